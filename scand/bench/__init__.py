@@ -1,0 +1,1 @@
+"""Benchmarks: each module measures one speed target and prints medians from one run."""

@@ -1,0 +1,1 @@
+"""Subcommands of the ``scand`` CLI, one module each, each with ``register(subparsers)``."""
