@@ -14,7 +14,9 @@ from collections.abc import Sequence
 #: Subcommand modules, in the order ``scand --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
     "scand.commands.demo",
+    "scand.commands.plan",
     "scand.commands.bench",
+    "scand.commands.toolpath",
 )
 
 
