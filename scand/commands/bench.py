@@ -9,6 +9,8 @@ import importlib
 #: ``add_arguments(parser)`` and ``run(args) -> int``.
 BENCH_MODULES: tuple[str, ...] = (
     "scand.bench.ik",
+    "scand.bench.maps",
+    "scand.bench.plan",
 )
 
 
