@@ -114,8 +114,8 @@ class TableConfig(_Section, kw_only=True):
     """
 
     # a_R, d_R keep the paper's names (eq. 2), which are also the file's keys.
-    a_R: float = -500.0  # mm, minus the x of the table axis in B  # noqa: N815
-    d_R: float = -200.0  # mm, minus the z of the table surface in B  # noqa: N815
+    a_R: float = -500.0  # mm, minus the x of the table axis in B
+    d_R: float = -200.0  # mm, minus the z of the table surface in B
     radius: float = 250.0  # mm, table disc radius
     thickness: float = 40.0  # mm, table disc thickness below the surface
 
@@ -374,7 +374,7 @@ class DevicesConfig(_Section, kw_only=True):
 DEFAULT_PLANNERS: Mapping[str, Mapping[str, Any]] = types.MappingProxyType(
     {
         "ray_shooting": {"lookahead": 70, "a0": 0.5, "rho": 1.5, "c_obs": 1000.0},
-        "dijkstra": {"n_omega": 41, "horizon": 0},
+        "dijkstra": {"n_omega": 61, "horizon": 0},
         "local_maxima": {"search_deg": 90.0},
     }
 )

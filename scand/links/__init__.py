@@ -1,0 +1,1 @@
+"""Device links (robot controller, rotary table, probe trigger) and their simulators."""
