@@ -93,7 +93,7 @@ def test_default_daemon_sections() -> None:
     assert cfg.key_prefix == "scand/cell1"
     assert cfg.daemon.planner == "ray_shooting"
     assert cfg.devices.robot.driver == "sim"
-    assert cfg.planners["dijkstra"] == {"n_omega": 41, "horizon": 0}
+    assert cfg.planners["dijkstra"] == {"n_omega": 61, "horizon": 0}
     shapes = [(o.shape, o.frame, o.name) for o in cfg.cell.obstacles]
     assert shapes == [("box", "base", "floor guard"), ("cylinder", "workpiece", "fixture")]
 
@@ -148,14 +148,14 @@ def test_partial_config_fills_defaults() -> None:
 def test_planner_options_merge_over_defaults() -> None:
     cfg = loads_config("[planners.ray_shooting]\nlookahead = 30\n[planners.thirdparty]\nx = 1\n")
     assert cfg.planners["ray_shooting"] == {"lookahead": 30, "a0": 0.5, "rho": 1.5, "c_obs": 1000.0}
-    assert cfg.planners["dijkstra"] == {"n_omega": 41, "horizon": 0}
+    assert cfg.planners["dijkstra"] == {"n_omega": 61, "horizon": 0}
     assert cfg.planners["thirdparty"] == {"x": 1}
     opts = cfg.planner_options("ray_shooting")
     opts["lookahead"] = 0
     assert cfg.planners["ray_shooting"]["lookahead"] == 30
     # defaults are not shared between configs
     default_config().planners["dijkstra"]["n_omega"] = 3
-    assert default_config().planners["dijkstra"]["n_omega"] == 41
+    assert default_config().planners["dijkstra"]["n_omega"] == 61
 
 
 def test_obstacles_replace_the_default_list() -> None:
