@@ -620,7 +620,8 @@ def generate(name: str, **params: Any) -> FloatArray:
 #: (ω_max 30 deg/s), and each location is reachable at some table angle in the default cell.
 _BUILTIN: Final[dict[str, dict[str, Any]]] = {
     "spherical": {"mode": "meridians", "density": 30.0},
-    "cylindrical": {"mode": "helix", "density": 80.0},
+    # From 100 mm down to 40 mm: lower, the probe body would meet the table top.
+    "cylindrical": {"mode": "helix", "density": 80.0, "height": 140.0, "margin": 40.0},
     "zigzag": {"density": 20.0},
     "zigzag_tilted": {"density": 20.0, "tilt": 30.0},
     "hold": {},
@@ -636,7 +637,8 @@ def builtin_paths(dt: float = DEFAULT_DT, steps: int = 200) -> dict[str, FloatAr
     for the default cell (Viper s650, table at ``T_R(θ) = T(500, 0, 200)·Rz(θ)``):
 
     - ``spherical``: 13 meridians (density 30 mm) from 75° down to −10° latitude, once around;
-    - ``cylindrical``: a helix of pitch 80 mm from 110 mm down to 10 mm, 1.25 turns;
+    - ``cylindrical``: a helix of pitch 80 mm on a 140 mm cylinder, from 100 mm down to 40 mm
+      (lower, the probe body would meet the table top), once around;
     - ``zigzag``: 8 passes 20 mm apart, probe straight down (about a tenth of it is out of
       reach at θ = 0: the table has to turn a little);
     - ``zigzag_tilted``: the same, probe tilted 30° about the pass direction;
