@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "scand.commands.plan",
     "scand.commands.bench",
     "scand.commands.toolpath",
+    "scand.commands.map",
 )
 
 
