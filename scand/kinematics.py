@@ -510,9 +510,12 @@ def _solve_into(
                 if i is None:
                     continue
                 if flip:  # FLIP is NOFLIP with θ4 + π, -θ5, θ6 + π (the same when singular)
-                    w = (np.where(regular, np.where(t4 > 0.0, t4 - math.pi, t4 + math.pi), t4),
-                         -t5,
-                         np.where(regular, np.where(t6 > 0.0, t6 - math.pi, t6 + math.pi), t6))
+                    t4f = t4 - np.copysign(math.pi, t4)
+                    t6f = t6 - np.copysign(math.pi, t6)
+                    if not regular.all():
+                        t4f = np.where(regular, t4f, t4)
+                        t6f = np.where(regular, t6f, t6)
+                    w = (t4f, -t5, t6f)
                 else:
                     w = (t4, t5, t6)
                 x4, ok4 = _limit(arm, 3, w[0])
