@@ -248,6 +248,9 @@ def _delay_edges(cell: Cell, lat: Lattice, costs: _Costs, g_next: FloatArray, ev
 #: Target rows per block of the min over the accelerations (keeps the block in the L2 cache).
 ROW_BLOCK = 12
 
+#: Steps of back-pointer memory a planner allocates when it is built (its thread's workspace).
+WARM_STEPS = 256
+
 _Shift = tuple[int, int, int, int, FloatArray]
 
 
@@ -292,6 +295,11 @@ class _Workspace:
         if self._bp.shape[0] < L:
             self._bp = np.empty((L, *self.shape), dtype=np.int8)
         return self._bp[:L]
+
+    def warm(self, L: int) -> None:
+        """Allocate and touch back-pointers for ``L`` steps now, so a plan of up to L steps
+        does not pay the page faults of fresh memory."""
+        self.backpointers(L).fill(0)
 
 
 _LOCAL = threading.local()
@@ -615,9 +623,15 @@ def polished(cell: Cell, maps: Maps, traj: Trajectory) -> Trajectory:
     v_cols = np.asarray(maps.valid_columns(traj.j0, traj.j1), dtype=bool)
     f, ok = sample_columns(f_cols, v_cols, theta[None, :])
     f, ok = f[0], ok[0]
-    for i in range(1, len(theta)):
-        if traj.f[i] > 0.0 and not maps.value_at(float(theta[i]), int(cols[i])).valid:
-            return traj
+    reached = np.flatnonzero(traj.f[1:] > 0.0) + 1
+    values_at = getattr(maps, "values_at", None)
+    if values_at is not None:  # the map cache's batched exact query
+        exact_ok = np.asarray(values_at(theta[reached], cols[reached]).valid, dtype=bool)
+    else:
+        exact_ok = np.array([maps.value_at(float(theta[i]), int(cols[i])).valid
+                             for i in reached], dtype=bool)
+    if not exact_ok.all():
+        return traj
     c = path_cost(np.rad2deg(theta), np.rad2deg(omega), np.rad2deg(alpha), np.where(ok, f, 0.0),
                   delay, cell.weights)
     if c.total > traj.cost + 1e-9:
@@ -670,6 +684,7 @@ class Dijkstra:
             raise ValueError(f"planners.dijkstra.polish must be true or false, got {polish_opt!r}")
         self.polish = polish_opt
         self.lattice = Lattice.build(cell, n_omega)  # fails here, not at the first step
+        _workspace(self.lattice).warm(WARM_STEPS)
         self.cell = cell
         self.n_omega = n_omega
         self.horizon = horizon
