@@ -421,3 +421,17 @@ def test_cell_from_config_and_header() -> None:
         bare.header()
     with pytest.raises(ValueError, match="exponents"):
         Cell(cell.arm, cell.table, cell.configuration, 0.1, 1.0, 1.0, np.ones(5), cell.weights)
+
+
+def test_builtin_patterns_are_reachable_but_the_round_ones_need_the_table_to_turn() -> None:
+    """Every built-in location is reachable at some table angle (obstacles included), and no
+    single angle reaches the whole cylindrical or spherical path (paper, section 2)."""
+    from scand.patterns import builtin_paths
+
+    cell = default_cell()
+    for name, poses in builtin_paths().items():
+        valid = MapCache(cell, poses).binary()
+        assert valid.any(axis=0).all(), f"{name}: a location no table angle reaches"
+        whole_path_from_one_angle = valid.all(axis=1).any()
+        if name in ("cylindrical", "spherical"):
+            assert not whole_path_from_one_angle, name
