@@ -254,8 +254,9 @@ def _point_box(x: FloatArray, y: FloatArray, z: FloatArray,
     return out
 
 
-def _point_cylinder(x: FloatArray, y: FloatArray, z: FloatArray,
-                    c: Sequence[FloatArray], R: FloatArray, H: FloatArray) -> FloatArray:
+def _radial_excess(x: FloatArray, y: FloatArray, c: Sequence[FloatArray], R: FloatArray
+                   ) -> FloatArray:
+    """How far (≥ 0) the points lie outside radius ``R`` of the z axis through ``c``."""
     dr = x - c[0]
     dr *= dr
     dy = y - c[1]
@@ -263,6 +264,12 @@ def _point_cylinder(x: FloatArray, y: FloatArray, z: FloatArray,
     np.sqrt(dr, out=dr)
     dr -= R
     np.maximum(dr, 0.0, out=dr)
+    return dr
+
+
+def _point_cylinder(x: FloatArray, y: FloatArray, z: FloatArray,
+                    c: Sequence[FloatArray], R: FloatArray, H: FloatArray) -> FloatArray:
+    dr = _radial_excess(x, y, c, R)
     dr *= dr
     half = 0.5 * np.asarray(H)
     dz = np.abs(z - (c[2] + half))
@@ -279,13 +286,7 @@ def _point_cylinder_parts(x: FloatArray, y: FloatArray, z: FloatArray, c: Sequen
                           ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Point–cylinder distance with its radial excess dr (≥ 0) and the signed axial offset
     ζ from the cylinder's mid-height (``half`` = height / 2)."""
-    dr = x - c[0]
-    dr *= dr
-    dy = y - c[1]
-    dr += dy * dy
-    np.sqrt(dr, out=dr)
-    dr -= R
-    np.maximum(dr, 0.0, out=dr)
+    dr = _radial_excess(x, y, c, R)
     zeta = z - (c[2] + half)
     dz = np.abs(zeta)
     dz -= half

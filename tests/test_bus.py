@@ -20,6 +20,7 @@ import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
 
+import linkutil
 import msgspec
 import numpy as np
 import pytest
@@ -76,12 +77,9 @@ def no_leaked_threads() -> Iterator[None]:
 
 
 async def wait_until(cond: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
-    """Poll ``cond`` on the loop until it holds; fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        await asyncio.sleep(0.001)
+    """Poll ``cond`` on the loop until it holds; fail after ``timeout`` s (this file's
+    deadline for :func:`linkutil.wait_until`)."""
+    await linkutil.wait_until(cond, what, timeout)
 
 
 def other_session(port: int) -> zenoh.Session:

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from planutil import band_map
 
 from plugins.dijkstra import (
     ANGLE_MARGIN,
@@ -35,14 +36,6 @@ TOL = 1e-9
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def band_map(centre_deg: np.ndarray, half_width_deg: float = 20.0, n_angles: int = 360
-             ) -> np.ndarray:
-    """A map whose free band (f > 0, peaked at its centre) follows ``centre_deg[k]``."""
-    angles = -180.0 + np.arange(n_angles) * (360.0 / n_angles)
-    d = (angles[:, None] - np.asarray(centre_deg, dtype=float)[None, :] + 180.0) % 360.0 - 180.0
-    return np.clip(1.0 - (d / half_width_deg) ** 2, 0.0, 1.0)
 
 
 def map_f(maps: GridMaps, theta: np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from planutil import ROWS_DEG, angle_gap, check_plan, jump_map, wrap_map
 
 from plugins.local_maxima import LocalMaxima, climb, peak_offset, track
 from scand.cell import default_cell
@@ -18,15 +19,9 @@ from scand.planning.runner import Plan, plan_path
 
 CELL = default_cell()
 DEG = math.pi / 180.0
-ROWS_DEG = -180.0 + np.arange(360.0)  # the rows of a 1° map
 
 
 # --------------------------------------------------------------------------- hand-made maps
-
-
-def _angle_gap(a: np.ndarray, b: np.ndarray | float) -> np.ndarray:
-    """|a − b| on the circle (deg)."""
-    return np.abs((a - b + 180.0) % 360.0 - 180.0)
 
 
 def disc_map(n: int = 240, centre_deg: float = 10.0, k0: int = 130, radius: float = 40.0
@@ -35,7 +30,7 @@ def disc_map(n: int = 240, centre_deg: float = 10.0, k0: int = 130, radius: floa
     positive side of a table resting at 0°; f rises from 0 on it to 1 at 40 from it, so the
     map announces it in the columns before it."""
     k = np.arange(n)[None, :]
-    d = np.hypot(_angle_gap(ROWS_DEG[:, None], centre_deg), k - k0) - radius
+    d = np.hypot(angle_gap(ROWS_DEG[:, None], centre_deg), k - k0) - radius
     return GridMaps(np.clip(d / 40.0, 0.0, 1.0))
 
 
@@ -47,21 +42,6 @@ def gap_map(n: int = 220) -> GridMaps:
     inside = np.minimum(ROWS_DEG - 10.0, 50.0 - ROWS_DEG)
     f[:, 60:160] = np.where(gap, np.clip(inside / 20.0, 0.0, 1.0), 0.0)[:, None]
     return GridMaps(f)
-
-
-def wrap_map(n: int = 260, start_deg: float = 150.0, speed_deg: float = 0.8) -> GridMaps:
-    """A free band ±70° around a ridge moving ``speed_deg`` per step (Fig. 12)."""
-    centre = start_deg + speed_deg * np.arange(n)
-    d = _angle_gap(ROWS_DEG[:, None], centre[None, :])
-    f = np.where(d < 70.0, np.maximum(0.5 + 0.5 * np.cos(np.pi * d / 70.0), 1e-3), 0.0)
-    return GridMaps(f)
-
-
-def jump_map(n: int = 120, period: int = 40) -> GridMaps:
-    """A free band of ±10° that jumps by 180° every ``period`` steps: no free path exists."""
-    centre = np.where((np.arange(n) // period) % 2 == 0, 0.0, 180.0)
-    d = _angle_gap(ROWS_DEG[:, None], centre[None, :])
-    return GridMaps(np.where(d <= 10.0, 1.0 - 0.05 * d, 0.0))
 
 
 def random_map(seed: int, n: int = 80) -> GridMaps:
@@ -80,30 +60,9 @@ def random_map(seed: int, n: int = 80) -> GridMaps:
 # --------------------------------------------------------------------------- plan checks
 
 
-def check_plan(plan: Plan, maps: GridMaps) -> None:
-    """Dynamics (eqs. 34–35 to 1e-9 on non-delayed steps), limits, and every step reachable
-    wherever its column has a reachable angle; delayed steps carry α = 0 before them."""
-    theta, omega, alpha = plan.array("theta"), plan.array("omega"), plan.array("alpha")
-    delay = plan.array("delay")
-    dt = CELL.dt
-    assert np.all(np.abs(alpha) <= CELL.alpha_max * (1 + 1e-9))
-    assert np.all(np.abs(omega) <= CELL.omega_max * (1 + 1e-9))
-    for k in range(len(theta) - 1):
-        if delay[k + 1] > 0.0:
-            assert alpha[k] == 0.0
-            continue
-        assert omega[k + 1] == pytest.approx(omega[k] + alpha[k] * dt, abs=1e-9)
-        assert theta[k + 1] == pytest.approx(
-            theta[k] + omega[k] * dt + 0.5 * alpha[k] * dt * dt, abs=1e-9)
-    for k, step in enumerate(plan.steps):
-        if maps.valid_columns(k, k + 1).any():
-            assert step.reachable, f"step {k}"
-            assert maps.value_at(step.theta, k).valid, f"step {k}"
-
-
 def plan_of(maps: GridMaps, initial: TableState, **options: object) -> Plan:
     plan = plan_path(CELL, maps, LocalMaxima(CELL, options), initial)
-    check_plan(plan, maps)
+    check_plan(CELL, plan, maps)
     return plan
 
 

@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import planutil
 import pytest
 
 from scand.cell import default_cell
@@ -29,11 +30,10 @@ DEG = math.pi / 180.0
 
 def band_map(n_steps: int, centre_deg, half_width_deg: float = 20.0, n_angles: int = 360
              ) -> np.ndarray:
-    """A map whose free band (f > 0, peaked in its middle) is centred on ``centre_deg[k]``."""
-    angles = -180.0 + np.arange(n_angles) * (360.0 / n_angles)
+    """:func:`planutil.band_map` over ``n_steps`` columns: here ``centre_deg`` may also be one
+    angle, held on every step (it is broadcast to ``(n_steps,)``)."""
     centre = np.broadcast_to(np.asarray(centre_deg, dtype=float), (n_steps,))
-    d = (angles[:, None] - centre[None, :] + 180.0) % 360.0 - 180.0
-    return np.clip(1.0 - (d / half_width_deg) ** 2, 0.0, 1.0)
+    return planutil.band_map(centre, half_width_deg, n_angles)
 
 
 # --------------------------------------------------------------------------- sampling

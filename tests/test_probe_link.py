@@ -2,22 +2,22 @@
 
 No mocks: the link talks through real ptys opened by name with pyserial, to a
 :class:`ProbeSimulator` or to the test itself on the master side, byte for byte.
-Waits are on conditions with deadlines; an autouse fixture fails a test that
-leaves a task or a file descriptor behind.
+Waits are on conditions with deadlines; a fixture run on every test (``no_leaks`` from
+conftest.py) fails a test that leaves a task or a file descriptor behind.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from functools import reduce
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from linkutil import Events, wait_until
 
 from scand.config import ProbeLinkConfig
 from scand.links import probe_wire as wire
@@ -27,50 +27,12 @@ from scand.links.serialio import RejectedError
 from scand.links.sim.probe import ProbeSimulator
 from scand.links.sim.pty import open_raw_pty
 
+pytestmark = pytest.mark.usefixtures("no_leaks")  # conftest.py
+
 CFG = ProbeLinkConfig(timeout_s=0.1)
-WAIT_S = 2.0  # s, longest any condition may take before the test fails
 
 
 # ------------------------------------------------------------------------ helpers
-
-
-class Events:
-    """Collects ``on_event(kind, reason)`` calls."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[str, str]] = []
-
-    def __call__(self, kind: str, reason: str) -> None:
-        self.items.append((kind, reason))
-
-    def kinds(self) -> list[str]:
-        return [k for k, _ in self.items]
-
-
-async def wait_until(cond: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
-    """Wait (yielding to the loop) until ``cond()`` holds; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.001)
-
-
-def _open_fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd"))
-
-
-@pytest.fixture(autouse=True)
-async def no_leaks() -> AsyncIterator[None]:
-    """Fail a test that leaves a task running or a file descriptor open."""
-    fds = _open_fds()
-    yield
-    await asyncio.sleep(0)
-    current = asyncio.current_task()
-    left = [t for t in asyncio.all_tasks() if t is not current and not t.done()]
-    assert not left, f"tasks left running: {left}"
-    leaked = _open_fds() - fds
-    assert not leaked, f"file descriptors left open: {leaked}"
 
 
 @pytest.fixture

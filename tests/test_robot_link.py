@@ -3,8 +3,8 @@
 No mocks of the link: every test talks bytes through a socket to a
 :class:`RobotSimulator`. Waits are on conditions with timeouts, never fixed sleeps;
 the speed-limit test steps the simulator's clock by hand and the back-off tests
-inject the link's sleep. Every test closes what it opened; an autouse fixture fails
-a test that leaves a task behind.
+inject the link's sleep. Every test closes what it opened; a fixture run on every
+test (``no_leaked_tasks`` from conftest.py) fails a test that leaves a task behind.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
+from linkutil import Events, ManualClock, wait_until
 
 from scand.config import RobotLinkConfig
 from scand.kinematics import VIPER_S650_DH, VIPER_S650_SPEEDS, Arm, viper_s650
@@ -31,6 +32,8 @@ from scand.links.recorder import FlightRecorder, escape_bytes
 from scand.links.robot import RobotLink, TcpRobotLink, check_target, open_robot_link
 from scand.links.sim.robot import RobotSimulator
 
+pytestmark = pytest.mark.usefixtures("no_leaked_tasks")  # conftest.py
+
 ARM = viper_s650()
 CFG = RobotLinkConfig(heartbeat_s=0.05, timeout_s=0.3, reconnect_max_s=0.4)
 WAIT_S = 3.0  # s, longest any condition may take before the test fails
@@ -39,52 +42,9 @@ WAIT_S = 3.0  # s, longest any condition may take before the test fails
 # ------------------------------------------------------------------------ helpers
 
 
-class Events:
-    """Collects ``on_event(kind, reason)`` calls."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[str, str]] = []
-
-    def __call__(self, kind: str, reason: str) -> None:
-        self.items.append((kind, reason))
-
-    def kinds(self) -> list[str]:
-        return [k for k, _ in self.items]
-
-    def count(self, kind: str) -> int:
-        return self.kinds().count(kind)
-
-
-class FakeClock:
-    """A monotonic clock that moves only when told."""
-
-    def __init__(self, t: float = 100.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-    def advance(self, dt: float) -> None:
-        self.t += dt
-
-
 async def until(cond: Callable[[], object], what: str, timeout_s: float = WAIT_S) -> None:
-    """Wait until ``cond()`` is true; fail naming ``what`` after ``timeout_s``."""
-    try:
-        async with asyncio.timeout(timeout_s):
-            while not cond():
-                await asyncio.sleep(0.002)
-    except TimeoutError:
-        pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-
-
-@pytest.fixture(autouse=True)
-async def _no_leaked_tasks() -> AsyncIterator[None]:
-    yield
-    await asyncio.sleep(0)
-    me = asyncio.current_task()
-    leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
-    assert not leaked, f"tasks left running: {leaked}"
+    """:func:`linkutil.wait_until` with this file's deadline, polling every 2 ms."""
+    await wait_until(cond, what, timeout_s, poll_s=0.002)
 
 
 @pytest.fixture
@@ -241,7 +201,7 @@ async def test_targets_are_acked_with_tick_and_actual_joints(
 
 
 async def test_joints_approach_target_within_speed_limits() -> None:
-    clock = FakeClock()
+    clock = ManualClock(100.0)
     q0 = (0.0,) * 6
     sim = RobotSimulator(ARM, q0=q0, clock=clock, watchdog_s=None)
     await sim.start()
@@ -625,7 +585,7 @@ def test_messages_refuse_values_that_must_not_go_on_the_wire() -> None:
 
 
 def test_recorder_ring_and_dump() -> None:
-    clock = FakeClock(1.5)
+    clock = ManualClock(1.5)
     rec = FlightRecorder("robot", capacity=3, clock=clock, max_frame_bytes=8)
     rec.record_out(b'{"a":1}\n')
     clock.advance(0.25)

@@ -3,8 +3,9 @@
 No mocks: the link talks through real ptys (``os.openpty``) opened by name with
 pyserial, to a :class:`TableSimulator` or to the test itself playing the controller
 on the master side, byte for byte. Time-dependent checks drive the simulator's
-clock by hand; waits are on conditions with deadlines, never fixed sleeps. An
-autouse fixture fails a test that leaves a task or a file descriptor behind.
+clock by hand; waits are on conditions with deadlines, never fixed sleeps. A fixture
+run on every test (``no_leaks`` from conftest.py) fails a test that leaves a task or a
+file descriptor behind.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ import math
 import os
 import random
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from linkutil import WAIT_S, Events, ManualClock, wait_until
 
 from scand.config import TableLinkConfig
 from scand.links import table_wire as wire
@@ -30,47 +32,13 @@ from scand.links.sim.table import TableModel, TableSimulator
 from scand.links.table import SerialTableLink, TableFlags, TableLink, open_table_link
 from scand.links.table_wire import Cmd
 
+pytestmark = pytest.mark.usefixtures("no_leaks")  # conftest.py
+
 CFG = TableLinkConfig(timeout_s=0.1, omega_max=40.0, alpha_max=30.0)
-WAIT_S = 2.0  # s, longest any condition may take before the test fails
 RAD = math.radians
 
 
 # ------------------------------------------------------------------------ helpers
-
-
-class ManualClock:
-    """A monotonic clock (s) that moves only when told."""
-
-    def __init__(self, t_s: float = 1000.0) -> None:
-        self.t_s = t_s
-
-    def __call__(self) -> float:
-        return self.t_s
-
-    def advance(self, dt_s: float) -> None:
-        self.t_s += dt_s
-
-
-class Events:
-    """Collects ``on_event(kind, reason)`` calls."""
-
-    def __init__(self) -> None:
-        self.items: list[tuple[str, str]] = []
-
-    def __call__(self, kind: str, reason: str) -> None:
-        self.items.append((kind, reason))
-
-    def kinds(self) -> list[str]:
-        return [k for k, _ in self.items]
-
-
-async def wait_until(cond: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
-    """Wait (yielding to the loop) until ``cond()`` holds; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(0.001)
 
 
 def crc16_bitwise(data: bytes) -> int:
@@ -82,23 +50,6 @@ def crc16_bitwise(data: bytes) -> int:
             crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
             crc &= 0xFFFF
     return crc
-
-
-def _open_fds() -> set[str]:
-    return set(os.listdir("/proc/self/fd"))
-
-
-@pytest.fixture(autouse=True)
-async def no_leaks() -> AsyncIterator[None]:
-    """Fail a test that leaves a task running or a file descriptor open."""
-    fds = _open_fds()
-    yield
-    await asyncio.sleep(0)  # let cancelled tasks finish
-    current = asyncio.current_task()
-    left = [t for t in asyncio.all_tasks() if t is not current and not t.done()]
-    assert not left, f"tasks left running: {left}"
-    leaked = _open_fds() - fds
-    assert not leaked, f"file descriptors left open: {leaked}"
 
 
 @pytest.fixture

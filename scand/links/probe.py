@@ -30,7 +30,12 @@ from scand.config import ProbeLinkConfig
 from scand.links import probe_wire as wire
 from scand.links.errors import ProtocolError
 from scand.links.recorder import FlightRecorder
-from scand.links.serialio import EventCallback, RequestLink, RequestStats
+from scand.links.serialio import (
+    EventCallback,
+    RequestLink,
+    RequestStats,
+    open_with_simulator,
+)
 
 if TYPE_CHECKING:
     from scand.links.sim.probe import ProbeSimulator
@@ -199,13 +204,13 @@ class SerialProbeLink(RequestLink[wire.Reply]):
 
     async def open(self) -> None:
         """Open the port and ask COUNT?; LinkDown/LinkTimeout/LinkError if that fails."""
-        self._open_stream(self.config.baudrate, _ReplyFramer(self), rs485=self.config.rs485)
-        try:
-            await self.count()
-        except BaseException:
-            self.close()
-            raise
-        self._event("link_up", f"probe trigger on {self.url} answers")
+        await self._open_checked(
+            self.config.baudrate,
+            _ReplyFramer(self),
+            self.count,
+            "probe trigger",
+            rs485=self.config.rs485,
+        )
 
     async def arm(self, path_id: str, expected_count: int) -> None:
         """Arm for ``path_id`` (``probe_wire.PATH_ID_RE``); ``expected_count`` pulses follow."""
@@ -315,12 +320,4 @@ async def open_probe_link(
 
         simulator = ProbeSimulator()
         url = simulator.open_pty()
-    link = SerialProbeLink(config, url, on_event=on_event)
-    try:
-        await link.open()
-    except BaseException:
-        link.close()
-        if simulator is not None:
-            simulator.close()
-        raise
-    return link, simulator
+    return await open_with_simulator(SerialProbeLink(config, url, on_event=on_event), simulator)

@@ -25,7 +25,9 @@ stream. Nothing here raises anything outside :mod:`scand.links.errors`.
 
 :class:`RequestLink` is the request/response machinery the table and probe links
 share: one request in flight, a deadline of ``timeout_s`` for the whole call, stale
-replies dropped and counted, the flight recorder and the ``on_event`` callback.
+replies dropped and counted, the flight recorder and the ``on_event`` callback; also the
+first request that checks a freshly opened port (``RequestLink._open_checked``) and the
+factories' last step, :func:`open_with_simulator`.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import errno
 import os
 import socket
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
@@ -54,6 +56,7 @@ __all__ = [
     "RejectedError",
     "SerialStream",
     "open_serial",
+    "open_with_simulator",
 ]
 
 F = TypeVar("F")
@@ -347,6 +350,25 @@ class RequestLink(Generic[F]):
             self.url, baudrate, rs485=rs485, framer=framer, on_down=self._port_failed
         )
 
+    async def _open_checked(
+        self,
+        baudrate: int,
+        framer: Framer[F],
+        check: Callable[[], Awaitable[object]],
+        who: str,
+        *,
+        rs485: bool = False,
+    ) -> None:
+        """Open the stream and ask ``check()``, the device's first request; if that raises,
+        close the port again and re-raise, else report ``"link_up"`` (``who`` answers)."""
+        self._open_stream(baudrate, framer, rs485=rs485)
+        try:
+            await check()
+        except BaseException:
+            self.close()
+            raise
+        self._event("link_up", f"{who} on {self.url} answers")
+
     def _port_failed(self, reason: str) -> None:
         message = f"{self.device} {self.url}: {reason}"
         self.recorder.note(message)
@@ -430,3 +452,30 @@ class RequestLink(Generic[F]):
             self._on_event(kind, reason)
         except Exception:  # a broken callback must not take the link down
             self._log.exception(f"{self.device} link on_event callback failed", kind=kind)
+
+
+class _Closable(Protocol):
+    def close(self) -> None: ...
+
+
+class _Openable(_Closable, Protocol):
+    async def open(self) -> None: ...
+
+
+_L = TypeVar("_L", bound=_Openable)
+_S = TypeVar("_S", bound=_Closable)
+
+
+async def open_with_simulator(link: _L, simulator: _S | None) -> tuple[_L, _S | None]:
+    """Open ``link`` (an ``open_*_link`` factory's last step); return ``(link, simulator)``.
+
+    If opening fails, close the link and the simulator (``None``: there is none) and re-raise.
+    """
+    try:
+        await link.open()
+    except BaseException:
+        link.close()
+        if simulator is not None:
+            simulator.close()
+        raise
+    return link, simulator

@@ -34,7 +34,12 @@ from scand.config import TableLinkConfig
 from scand.links import table_wire as wire
 from scand.links.errors import ProtocolError
 from scand.links.recorder import FlightRecorder
-from scand.links.serialio import EventCallback, RequestLink, RequestStats
+from scand.links.serialio import (
+    EventCallback,
+    RequestLink,
+    RequestStats,
+    open_with_simulator,
+)
 from scand.links.table_wire import Cmd, NakCode, TableFlags
 
 if TYPE_CHECKING:
@@ -167,13 +172,9 @@ class SerialTableLink(RequestLink[wire.Frame]):
 
     async def open(self) -> None:
         """Open the port and PING the controller; LinkDown/LinkTimeout/ProtocolError if not."""
-        self._open_stream(self.config.baudrate, _ReplyFramer(self))
-        try:
-            await self.ping()
-        except BaseException:
-            self.close()
-            raise
-        self._event("link_up", f"table controller on {self.url} answers")
+        await self._open_checked(
+            self.config.baudrate, _ReplyFramer(self), self.ping, "table controller"
+        )
 
     async def ping(self) -> Ack:
         """Check the controller answers; ProtocolError if it speaks another version."""
@@ -272,12 +273,4 @@ async def open_table_link(
 
         simulator = TableSimulator(config.omega_max, config.alpha_max)
         url = simulator.open_pty()
-    link = SerialTableLink(config, url, on_event=on_event)
-    try:
-        await link.open()
-    except BaseException:
-        link.close()
-        if simulator is not None:
-            simulator.close()
-        raise
-    return link, simulator
+    return await open_with_simulator(SerialTableLink(config, url, on_event=on_event), simulator)
