@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "scand.commands.bench",
     "scand.commands.toolpath",
     "scand.commands.map",
+    "scand.commands.run",
 )
 
 

@@ -1,0 +1,316 @@
+"""The wiring: config → cell, planner, cycle, links, bus → the loop, until told to stop.
+
+:func:`run_daemon` builds everything from a :class:`~scand.config.Config`, in this order,
+closing what it opened (in reverse) whatever happens:
+
+1. the :class:`~scand.cell.Cell` and the planner (``registry.create`` with the config's
+   options for ``daemon.planner``; a test may pass its own);
+2. the Zenoh :class:`~scand.daemon.bus.Bus` under ``Config.key_prefix``, with the plan
+   queryable served by :func:`plan_handler`;
+3. the three links through their factories (the driver each config section names;
+   ``sim=True`` makes all three simulators) — each comes back connected or raises;
+4. the :class:`~scand.daemon.cycle.Cycle`, starting from the table's encoder angle at rest and
+   the arm's reported joints, and the :class:`~scand.daemon.deadline.PlannerRunner` with the
+   budget ``deadline_fraction · Δt``;
+5. the :class:`~scand.daemon.loop.Loop`, run until ``stop_event`` is set; it then cuts the
+   path, brakes the table to rest within α_max, holds the arm, stops the table and disarms
+   the probe.
+
+Then the links are closed, then the simulators, then the bus. Signals are the caller's
+business (``scand run`` sets ``stop_event`` on SIGTERM and SIGINT).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import math
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, cast
+
+import msgspec
+import numpy as np
+import structlog
+
+from scand.cell import Cell
+from scand.config import Config, DevicesConfig
+from scand.daemon.bus import Bus, PlanRequest
+from scand.daemon.cycle import Cycle
+from scand.daemon.deadline import DEFAULT_CUTOFF_AFTER, PlannerRunner
+from scand.daemon.loop import LinkEventQueue, Links, Loop, LoopClock, LoopOptions
+from scand.links.probe import open_probe_link
+from scand.links.robot import open_robot_link
+from scand.links.table import open_table_link
+from scand.planning.interface import Planner, PlannerError, TableState
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from scand.links.probe import SerialProbeLink
+    from scand.links.robot import TcpRobotLink
+    from scand.links.sim.probe import ProbeSimulator
+    from scand.links.sim.robot import RobotSimulator
+    from scand.links.sim.table import TableSimulator
+    from scand.links.table import SerialTableLink
+
+__all__ = ["DaemonSummary", "Running", "plan_handler", "run_daemon", "sim_devices"]
+
+#: Python's thread switch interval while the daemon runs (s): a planner thread computing in
+#: pure Python holds the GIL for at most this long before the loop thread gets it back.
+SWITCH_INTERVAL_S = 5e-4
+
+_START_REST_S = 5.0  # s, longest wait for a table found moving at start to come to rest
+
+
+@dataclass
+class _Devices:
+    """The links and simulators opened so far; :meth:`close` closes the links, then the
+    simulators, each guarded so that the others still close."""
+
+    table: SerialTableLink | None = None
+    robot: TcpRobotLink | None = None
+    probe: SerialProbeLink | None = None
+    table_sim: TableSimulator | None = None
+    robot_sim: RobotSimulator | None = None
+    probe_sim: ProbeSimulator | None = None
+
+    async def close(self) -> None:
+        log = structlog.get_logger("scand.daemon")
+
+        async def guarded(what: str, close: Callable[[], object]) -> None:
+            try:
+                result = close()
+                if inspect.isawaitable(result):
+                    await result
+            except Exception:  # every close runs, whatever one of them does
+                log.exception("closing failed", what=what)
+
+        if self.probe is not None:
+            await guarded("probe link", self.probe.close)
+        if self.robot is not None:
+            await guarded("robot link", self.robot.close)
+        if self.table is not None:
+            await guarded("table link", self.table.close)
+        if self.probe_sim is not None:
+            await guarded("probe simulator", self.probe_sim.close)
+        if self.robot_sim is not None:
+            await guarded("robot simulator", self.robot_sim.stop)
+        if self.table_sim is not None:
+            await guarded("table simulator", self.table_sim.close)
+
+
+@dataclass
+class Running:
+    """Everything a running daemon is made of (for :func:`run_daemon`'s ``on_ready``)."""
+
+    config: Config
+    cell: Cell
+    cycle: Cycle
+    runner: PlannerRunner
+    loop: Loop
+    bus: Bus
+    links: Links
+    robot_sim: RobotSimulator | None = None
+    table_sim: TableSimulator | None = None
+    probe_sim: ProbeSimulator | None = None
+
+
+@dataclass
+class DaemonSummary:
+    """What a daemon run did (interface units: deg, deg/s, deg/s², s, ms)."""
+
+    planner: str  # the configured planner
+    wall_s: float  # s, from the first tick to the end
+    cpu_s: float  # s, CPU time of the whole process over the same span
+    loop: dict[str, Any]  # LoopStats.summary(): ticks, late, skipped, misses, jitter ms …
+    steps: int  # steps run (locations whose tick came)
+    measured: int  # of those, measured (their probe pulse went out)
+    not_measured: int  # of those, not measured (out of range, arm clamped, rejected, pulse lost)
+    late_answers: int  # planner answers that came after their deadline (discarded)
+    cut_offs: int  # times the planner was cut off
+    events: Counter[str] = field(default_factory=Counter)  # events published, by kind
+    path_done: bool = False  # the last path ended normally (not cut)
+    probe_count: int | None = None  # pulses the probe simulator registered (sim only)
+    table_theta_deg: float | None = None  # deg, the table simulator's encoder at the end
+    last_theta_deg: float | None = None  # deg, the last commanded table angle
+
+    @property
+    def cpu_percent(self) -> float:
+        """CPU time over wall time, in percent of one core."""
+        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def sim_devices(devices: DevicesConfig) -> DevicesConfig:
+    """``devices`` with all three drivers set to ``"sim"`` (a robot simulator on loopback,
+    on a free port unless the section already chose the simulator; no RS485 on a pty)."""
+    robot = devices.robot
+    if robot.driver != "sim":
+        robot = msgspec.structs.replace(robot, driver="sim", host="127.0.0.1", port=0)
+    return msgspec.structs.replace(
+        devices,
+        robot=robot,
+        table=msgspec.structs.replace(devices.table, driver="sim"),
+        probe=msgspec.structs.replace(devices.probe, driver="sim", rs485=False),
+    )
+
+
+def plan_handler(config: Config, cell: Cell) -> Callable[[PlanRequest], bytes]:
+    """The ``{prefix}/plan`` handler: plan a toolpath offline with a registered planner
+    (:func:`~scand.planning.runner.plan_path`) and return the plan file's bytes. Raises
+    ``ValueError`` (the bus replies "refused") for an unknown planner or a bad initial state.
+    Runs in the bus's plan worker thread."""
+    from scand.maps import MapCache
+    from scand.planning import registry
+    from scand.planning.planfile import encode_plan
+    from scand.planning.runner import plan_path
+    from scand.toolpath import poses_array
+
+    def handle(request: PlanRequest) -> bytes:
+        if abs(request.omega0) > math.degrees(cell.omega_max):
+            raise ValueError(f"omega0 {request.omega0:g} deg/s exceeds omega_max "
+                             f"{math.degrees(cell.omega_max):g} deg/s")
+        try:  # only registered names: nothing else is ever imported
+            planner = registry.create(request.planner, cell,
+                                      config.planner_options(request.planner))
+        except PlannerError as exc:
+            raise ValueError(str(exc)) from None
+        maps = MapCache(cell, poses_array(request.toolpath))
+        initial = TableState(math.radians(request.theta0), math.radians(request.omega0))
+        plan = plan_path(cell, maps, planner, initial, name=request.planner)
+        return encode_plan(plan)
+
+    return handle
+
+
+async def _table_at_rest(table: SerialTableLink) -> float:
+    """The table's encoder angle (rad) once at rest (stopping it first if it moves)."""
+    reading = await table.encoder()
+    if abs(reading.omega_rad_s) > 1e-6:
+        await table.stop()
+        async with asyncio.timeout(_START_REST_S):
+            while abs(reading.omega_rad_s) > 1e-6:
+                await asyncio.sleep(0.05)
+                reading = await table.encoder()
+    return reading.theta_rad
+
+
+async def run_daemon(
+    config: Config,
+    *,
+    sim: bool,
+    stop_event: asyncio.Event,
+    clock: LoopClock | None = None,
+    planner: Planner | None = None,
+    cutoff_after: int = DEFAULT_CUTOFF_AFTER,
+    robot_q0_rad: Sequence[float] | None = None,
+    loop_options: LoopOptions | None = None,
+    on_publish: Callable[[str, dict[str, Any]], None] | None = None,
+    on_ready: Callable[[Running], None] | None = None,
+) -> DaemonSummary:
+    """Run the daemon of ``config`` until ``stop_event`` is set (see the module docstring).
+
+    ``sim``: all three links are simulators (whatever the config's drivers). ``clock``: the
+    loop's clock (default :class:`~scand.daemon.loop.RealClock`). ``planner``: use this
+    planner object instead of ``registry.create(config.daemon.planner, …)`` (tests).
+    ``cutoff_after``: consecutive misses that cut the planner off for the path.
+    ``robot_q0_rad``: where a simulated arm starts (rad; default all zero). ``on_publish``
+    sees every record and event the loop publishes; ``on_ready(running)`` is called once
+    everything is up, just before the first tick.
+
+    Raises :class:`~scand.planning.interface.PlannerError` (unknown or broken planner),
+    :class:`~scand.config.ConfigError` or :class:`~scand.daemon.bus.BusError` (Zenoh does not
+    open) and :class:`~scand.links.errors.LinkError` (a device does not answer at start).
+    """
+    from scand.planning import registry
+
+    log = structlog.get_logger("scand.daemon")
+    cell = Cell.from_config(config.cell)
+    name = config.daemon.planner
+    if planner is None:
+        planner = registry.create(name, cell, config.planner_options(name))
+    else:
+        name = str(getattr(planner, "name", name))
+    devices = sim_devices(config.devices) if sim else config.devices
+    events: Counter[str] = Counter()
+    link_events = LinkEventQueue()
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    async with contextlib.AsyncExitStack() as stack:
+        stack.callback(sys.setswitchinterval, switch_interval)
+        bus = Bus(config.zenoh, config.key_prefix, dt=cell.dt,
+                  queue_size=config.daemon.queue_size)
+        stack.push_async_callback(bus.close)
+        await bus.open()
+        bus.set_plan_handler(plan_handler(config, cell))
+
+        devs = _Devices()
+        stack.push_async_callback(devs.close)  # links first, then the simulators
+        devs.table, devs.table_sim = await open_table_link(devices.table,
+                                                           link_events.callback("table"))
+        devs.robot, devs.robot_sim = await open_robot_link(
+            devices.robot, cell.arm, link_events.callback("robot"), cell_id=config.cell.id,
+            q0_rad=robot_q0_rad)
+        devs.probe, devs.probe_sim = await open_probe_link(devices.probe,
+                                                           link_events.callback("probe"))
+        table, robot, probe = devs.table, devs.robot, devs.probe
+        table_sim, robot_sim, probe_sim = devs.table_sim, devs.robot_sim, devs.probe_sim
+        link_events.drain()  # the links' own "link_up" at opening: the start event says it
+
+        theta0 = await _table_at_rest(table)
+        stall_ticks = max(1, math.ceil(config.daemon.stall_timeout_s / cell.dt - 1e-9))
+        cycle = Cycle(cell, name, stall_ticks=stall_ticks, initial=TableState(theta0, 0.0))
+        if (actual := robot.actual_q()) is not None:
+            cycle.q_cmd = np.array(actual.q_rad, dtype=float)
+        runner = PlannerRunner(planner, config.daemon.deadline_fraction * cell.dt,
+                               cutoff_after=cutoff_after, name=name)
+        stack.callback(runner.close)
+        cycle.bind_planner(cast(Planner, runner))  # resets go through the worker thread
+
+        def publish(kind: str, payload: dict[str, Any]) -> None:
+            if kind == "event":
+                events[str(payload.get("kind"))] += 1
+            if on_publish is not None:
+                on_publish(kind, payload)
+
+        links = Links(table=table, robot=robot, probe=probe)
+        loop = Loop(cycle, runner, bus, links, link_events=link_events, clock=clock,
+                    options=loop_options, on_publish=publish)
+        loop.publish_event({"kind": "started", "reason": _start_reason(
+            name, cell, devices, table, robot, probe, theta0)})
+        if on_ready is not None:
+            on_ready(Running(config, cell, cycle, runner, loop, bus, links, robot_sim,
+                             table_sim, probe_sim))
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        try:
+            stats = await loop.run(stop_event)
+        finally:
+            wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
+        loop.publish_event({"kind": "stopped", "reason": (
+            f"stop requested: {stats.ticks} ticks, {cycle.measured - stats.pulses_lost} measured, "
+            f"{cycle.not_measured + stats.pulses_lost} not measured, {stats.fallbacks} fallbacks, "
+            f"{stats.misses} misses, {stats.late} late ticks")})
+        summary = DaemonSummary(
+            planner=name, wall_s=wall_s, cpu_s=cpu_s, loop=stats.summary(),
+            steps=cycle.k + 1, measured=cycle.measured - stats.pulses_lost,
+            not_measured=cycle.not_measured + stats.pulses_lost,
+            late_answers=runner.late_answers, cut_offs=runner.cut_offs, events=events,
+            path_done=loop.last_path_end == "done",
+            probe_count=None if probe_sim is None else probe_sim.count,
+            table_theta_deg=None if table_sim is None else table_sim.encoder_deg(),
+            last_theta_deg=math.degrees(cycle.table.theta),
+        )
+        log.info("scand stopped", ticks=stats.ticks, cpu_percent=round(summary.cpu_percent, 1))
+    return summary
+
+
+def _start_reason(name: str, cell: Cell, devices: DevicesConfig, table: SerialTableLink,
+                  robot: TcpRobotLink, probe: SerialProbeLink, theta0: float) -> str:
+    return (f"scand running: planner {name}, Δt {cell.dt * 1e3:g} ms; table {devices.table.driver} "
+            f"{table.url} at {math.degrees(theta0):.3f} deg; robot {devices.robot.driver} "
+            f"{robot.host}:{robot.port}; probe {devices.probe.driver} {probe.url}")
+

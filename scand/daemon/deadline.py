@@ -1,0 +1,346 @@
+"""Asking the planner within a deadline: one worker thread, misses, late answers, cut-off.
+
+:class:`PlannerRunner` runs ``planner.step(ctx)`` in ONE dedicated worker thread (a daemon
+thread, so a planner that never returns cannot keep the process alive) and awaits the answer
+on the asyncio loop with ``asyncio.wait_for(asyncio.wrap_future(...), budget_s)``:
+
+- the answer came in time: ``Answer(result, missed=False, error=None)``;
+- the budget passed: a *miss*, ``Answer(None, True, None)``; the planner goes on computing in
+  its thread and its answer, when it comes, is discarded (counted as a late answer);
+- the previous call is still running (a late or hung planner): a miss at once, without
+  asking, so a hung planner never stalls the loop — exactly one miss per tick;
+- the planner raised: ``Answer(None, False, "raised TypeError: …")``;
+- after ``cutoff_after`` consecutive misses the planner is *cut off*: one ``cut_off`` event,
+  and every later tick answers ``Answer(None, False, "cut off …")`` at once, so the caller uses
+  the fallback; :meth:`PlannerRunner.reset` (a new path) asks the planner again.
+
+The caller (:class:`~scand.daemon.cycle.Cycle`) turns every answer that is not a result into
+``rotate_oor`` for that tick.
+
+Maps. The loop's :class:`~scand.maps.MapCache` is extended, read and released by the loop
+thread; a planner that overruns its deadline would go on reading it in the worker thread at
+the same time. So the planner is given its own mirror of the path's map: the loop thread hands
+the new locations' poses over (a copy, through a lock-protected list) and the worker thread
+extends and releases the mirror before each step. The mirror holds the same values (the same
+cell, the same poses), and no map object is ever touched by two threads. A context whose maps
+is not a MapCache (a hand-made map in a test) is passed through as is.
+
+``planner.reset`` also runs in the worker thread, in order with the steps.
+
+Units: seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import math
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import structlog
+from numpy.typing import NDArray
+
+from scand.maps import MapCache
+from scand.planning.interface import Planner, StepContext, StepResult, TableState
+
+__all__ = ["DEFAULT_CUTOFF_AFTER", "Answer", "PlannerRunner"]
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_CUTOFF_AFTER = 20
+"""Consecutive misses after which the planner is cut off for the rest of the path."""
+
+#: Columns the planner's mirror keeps behind the step it is asked about (as the loop's map).
+KEEP_BEHIND = 8
+
+_COMPUTE_SAMPLES = 10_000  # planner compute times kept (a ring)
+
+
+class Answer(NamedTuple):
+    """The planner's answer for one tick: ``(answer, missed, error)``.
+
+    ``answer`` is what ``step`` returned (not yet checked) or None; ``missed``: the deadline
+    passed (or the planner was still busy); ``error``: why there is no answer otherwise (the
+    planner raised, or it is cut off), else None.
+    """
+
+    answer: StepResult | None
+    missed: bool
+    error: str | None
+
+
+class _Worker:
+    """One daemon thread running submitted callables in order."""
+
+    def __init__(self, name: str) -> None:
+        self._jobs: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future[Any]:
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        self._jobs.put((fut, fn, args))
+        return fut
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            fut, fn, args = job
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:  # handed to whoever awaits the future
+                fut.set_exception(exc)
+
+    def close(self, timeout_s: float) -> bool:
+        """Stop after the queued jobs; wait up to ``timeout_s``; True when the thread ended.
+        Idempotent: a second call waits again."""
+        if not self._stopping:
+            self._stopping = True
+            self._jobs.put(None)
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+
+class _Mirror:
+    """The worker thread's copy of the current path's map (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._inbox: list[tuple[int, FloatArray]] = []  # (path generation, poses (k, 4, 4))
+        self.gen = -1  # worker side: generation of ``maps``
+        self.maps: MapCache | None = None  # worker side
+
+    def hand_over(self, gen: int, poses: FloatArray) -> None:
+        """Loop thread: queue poses (a copy) for the mirror of path generation ``gen``."""
+        with self._lock:
+            self._inbox.append((gen, poses))
+
+    def update(self, gen: int, cell: Any) -> MapCache:
+        """Worker thread: take the handed-over poses; the mirror of generation ``gen``."""
+        with self._lock:
+            inbox, self._inbox = self._inbox, []
+        for g, poses in inbox:
+            if g > self.gen:
+                self.gen, self.maps = g, MapCache(cell)
+            if g == self.gen and self.maps is not None:
+                self.maps.extend(poses)
+        if self.maps is None or self.gen != gen:  # nothing handed over for it (cannot happen)
+            self.gen, self.maps = gen, MapCache(cell)
+        return self.maps
+
+
+def _retrieve(fut: asyncio.Future[Any]) -> None:
+    """Mark a future's exception as retrieved (it is reported elsewhere)."""
+    if not fut.cancelled():
+        fut.exception()
+
+
+class PlannerRunner:
+    """Asks ``planner`` for each step within ``budget_s`` (see the module docstring).
+
+    ``cutoff_after``: consecutive misses that cut the planner off until the next path
+    (0: never). ``name`` is the planner's name in events and messages. ``isolate_maps``:
+    give the planner its own mirror of a :class:`MapCache` (default; see the module
+    docstring). Call :meth:`close` when done.
+    """
+
+    def __init__(self, planner: Planner, budget_s: float, *,
+                 cutoff_after: int = DEFAULT_CUTOFF_AFTER, name: str | None = None,
+                 isolate_maps: bool = True) -> None:
+        if not (math.isfinite(budget_s) and budget_s > 0.0):
+            raise ValueError(f"budget_s must be a finite number > 0 s, got {budget_s!r}")
+        if cutoff_after < 0:
+            raise ValueError(f"cutoff_after must be ≥ 0, got {cutoff_after}")
+        self.planner = planner
+        self.budget_s = float(budget_s)  # s, the time one step may take
+        self.cutoff_after = cutoff_after
+        self.name = name or str(getattr(planner, "name", type(planner).__name__))
+        self.isolate_maps = isolate_maps
+        self.asked = 0  # steps handed to the planner
+        self.answered = 0  # answers in time
+        self.misses = 0  # ticks missed (deadline passed or still busy)
+        self.busy_misses = 0  # of those: the planner was still busy with an earlier step
+        self.errors = 0  # steps that raised
+        self.cut_offs = 0  # times the planner was cut off
+        self.consecutive_misses = 0
+        self.cut_off = False
+        self.compute_s: deque[float] = deque(maxlen=_COMPUTE_SAMPLES)  # s, finished steps
+        self._late_lock = threading.Lock()
+        self._late_answers = 0
+        self._events: list[dict[str, Any]] = []
+        self._worker = _Worker(f"scand-planner-{self.name}")
+        self._last: concurrent.futures.Future[Any] | None = None  # the last job of any kind
+        self._last_step: concurrent.futures.Future[Any] | None = None  # the last step job
+        self._mirror = _Mirror()
+        self._gen = 0  # path generation (+1 at every reset)
+        self._source: object = None  # the loop's maps the mirror follows
+        self._handed = 0  # locations of ``_source`` handed over to the mirror
+        self._closed = False
+        self._log = structlog.get_logger("scand.daemon.deadline").bind(planner=self.name)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def busy(self) -> bool:
+        """True while the planner is still computing (or has queued) an earlier step. A
+        queued ``reset`` does not count: the next step simply runs after it."""
+        return self._last_step is not None and not self._last_step.done()
+
+    @property
+    def late_answers(self) -> int:
+        """Answers that came after their deadline (and were discarded)."""
+        with self._late_lock:
+            return self._late_answers
+
+    def take_events(self) -> list[dict[str, Any]]:
+        """The runner's events since the last call (``cut_off``, ``planner_restored``)."""
+        events, self._events = self._events, []
+        return events
+
+    async def idle(self, timeout_s: float | None = None) -> bool:
+        """Wait until the worker has finished every job (at most ``timeout_s``); True if so."""
+        last = self._last
+        if last is None or last.done():
+            return True
+        waiter = asyncio.wrap_future(last)
+        waiter.add_done_callback(_retrieve)
+        try:  # shielded: a timeout here must not cancel a job still queued
+            await asyncio.wait_for(asyncio.shield(waiter), timeout_s)
+        except TimeoutError:
+            return False
+        except Exception:  # the job's own failure is not this wait's business
+            return True
+        return True
+
+    # ------------------------------------------------------------------ the calls
+
+    def reset(self, state: TableState) -> None:
+        """A new path starts with the table at ``state``: the planner is asked again (after a
+        cut-off) and its ``reset`` runs in the worker thread before its next step."""
+        self._source = None  # the next ask starts a new mirror
+        self.consecutive_misses = 0
+        if self.cut_off:
+            self.cut_off = False
+            self._events.append({"kind": "planner_restored", "seq": None,
+                                 "reason": f"new path: asking {self.name} again"})
+        self._last = self._worker.submit(self._reset_job, state)
+
+    def _reset_job(self, state: TableState) -> None:
+        try:
+            self.planner.reset(state)
+        except Exception:  # a plugin's bug: its steps will tell
+            self._log.exception("planner reset failed")
+
+    async def ask(self, ctx: StepContext) -> Answer:
+        """The planner's answer for ``ctx`` within the budget (see the module docstring)."""
+        if self._closed:
+            raise RuntimeError("PlannerRunner is closed")
+        if self.cut_off:
+            return Answer(None, False, f"{self.name} cut off after {self.cutoff_after} "
+                                       "consecutive misses (until the path ends)")
+        if self.busy:
+            self.busy_misses += 1
+            return self._missed(ctx, "still computing an earlier step")
+        job_ctx, gen = self._prepare(ctx)
+        fut = self._worker.submit(self._step_job, job_ctx, gen)
+        self._last = self._last_step = fut
+        self.asked += 1
+        try:
+            result = await asyncio.wait_for(asyncio.wrap_future(fut), self.budget_s)
+        except TimeoutError:
+            fut.add_done_callback(self._late)
+            return self._missed(ctx, f"no answer within {self.budget_s * 1e3:.1f} ms")
+        except Exception as exc:
+            self.errors += 1
+            self.consecutive_misses = 0
+            return Answer(None, False, f"raised {type(exc).__name__}: {exc}")
+        self.answered += 1
+        self.consecutive_misses = 0
+        return Answer(result, False, None)
+
+    def _missed(self, ctx: StepContext, why: str) -> Answer:
+        self.misses += 1
+        self.consecutive_misses += 1
+        if self.cutoff_after and self.consecutive_misses >= self.cutoff_after:
+            self.cut_off = True
+            self.cut_offs += 1
+            reason = (f"{self.name} cut off after {self.consecutive_misses} consecutive "
+                      f"deadline misses (last: {why}): rotate_oor until the path ends")
+            self._events.append({"kind": "cut_off", "seq": ctx.k + 1, "reason": reason})
+            self._log.warning("planner cut off", misses=self.consecutive_misses, last=why)
+        return Answer(None, True, None)
+
+    def _late(self, fut: concurrent.futures.Future[Any]) -> None:
+        """Worker thread (or the loop, if already done): a discarded answer came in."""
+        if fut.cancelled():  # it never started: nothing came
+            return
+        with self._late_lock:
+            self._late_answers += 1
+        if fut.exception() is not None:
+            self._log.info("late planner step raised", error=repr(fut.exception()))
+
+    def _prepare(self, ctx: StepContext) -> tuple[StepContext, int]:
+        """Loop thread: the context the planner gets and the path generation it belongs to."""
+        ctx = dataclasses.replace(ctx, deadline_s=self.budget_s)
+        maps = ctx.maps
+        if not (self.isolate_maps and isinstance(maps, MapCache)):
+            return ctx, -1
+        if maps is not self._source:  # a path the mirror has not followed yet
+            self._source = maps
+            self._handed = 0
+            self._gen += 1
+        n = len(maps)
+        if n > self._handed:
+            first = max(self._handed, maps.first_retained)
+            poses = np.stack([maps.location(j) for j in range(first, n)])
+            if first > self._handed:  # released before it was handed over: hold the first
+                poses = np.concatenate([np.repeat(poses[:1], first - self._handed, axis=0),
+                                        poses])
+            self._mirror.hand_over(self._gen, poses)
+            self._handed = n
+        return ctx, self._gen
+
+    def _step_job(self, ctx: StepContext, gen: int) -> StepResult:
+        """Worker thread: bring the mirror up to date, then ask the planner."""
+        if gen >= 0:
+            mirror = self._mirror.update(gen, ctx.cell)
+            mirror.release_before(max(0, ctx.k - KEEP_BEHIND))
+            ctx = dataclasses.replace(ctx, maps=mirror)
+        t0 = time.perf_counter()
+        try:
+            return self.planner.step(ctx)
+        finally:
+            self.compute_s.append(time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ closing
+
+    def close(self, timeout_s: float = 1.0) -> bool:
+        """Stop the worker thread after its queued jobs, waiting up to ``timeout_s``.
+
+        Returns False when the planner is still computing (a hung planner): its thread is a
+        daemon thread and is left behind (it cannot keep the process alive). Idempotent (a
+        second call waits again).
+        """
+        first = not self._closed
+        self._closed = True
+        ended = self._worker.close(timeout_s)
+        if not ended and first:
+            self._log.warning("planner thread still running at close; left behind",
+                              timeout_s=timeout_s)
+        return ended

@@ -1,0 +1,789 @@
+"""The fixed-rate loop: ticks on absolute deadlines, the three links in step, state records.
+
+Time. Tick n is due at ``t0 + n·Δt`` on a monotonic clock (:class:`RealClock`:
+``time.perf_counter``), never drifting: :meth:`Loop.tick` returns its next wake time and the
+loop waits until it (the schedule is data, as in Klipper's reactor). :class:`RealClock` sleeps
+on asyncio until 3 ms before the deadline (asyncio's sleep wakes up to ~1 ms late), then in
+the kernel until 0.3 ms before it, and spins the rest on ``perf_counter``. A tick that starts
+more than ``late_after_s`` after its deadline is *late*: counted, and reported (how late, and
+how long the previous tick's work took) at most once per ``report_every_s``. A loop that fell
+a whole tick or more behind skips the missed deadlines (counted, reported) and runs the next
+tick at once — it never bursts.
+:class:`VirtualClock` advances instantly (tests).
+
+One tick, at its deadline:
+
+1. issue the commands computed by the previous tick *for this tick* — probe pulse, robot
+   joint target, table setpoint — concurrently, one task per link, each stamped with the time
+   it was handed to its link (the three within a fraction of a millisecond of each other,
+   right at the deadline: the cheapest and most time-critical, the pulse, goes first). A
+   link whose previous command is still in flight (a slow ack) gets nothing this tick and
+   counts as not acknowledged; the loop never waits for a link;
+2. publish the previous tick's state record, its acknowledgements and measured values now
+   known (each link had a whole Δt to answer);
+3. handle link events: a link that fails (``LinkDown``, a timeout, a refusal) is reported
+   ``link_down`` with its cause and the path is cut (:meth:`Cycle.abort`): the table brakes to
+   rest within α_max and the arm holds; ``link_up`` when it answers again (the robot link
+   reconnects by itself, the serial links are reopened with back-off);
+4. ``bus.drain()`` → :meth:`Cycle.begin` → :meth:`PlannerRunner.ask` within
+   ``deadline_fraction·Δt`` → :meth:`Cycle.finish`: the next tick's commands and record; the
+   tick's events are published at once.
+
+Stopping (``stop`` set): the path is cut, the table brakes to rest within α_max (one tick at
+a time, on schedule), the last record goes out, then the arm holds, the table stops and the
+probe is disarmed. Units: s, rad inside; records and events in interface units (deg).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import structlog
+
+from scand.daemon.bus import BusError, Received
+from scand.daemon.cycle import Commands, Cycle
+from scand.daemon.deadline import PlannerRunner
+from scand.links.errors import LinkError
+from scand.links.probe import ProbeLink
+from scand.links.robot import RobotLink
+from scand.links.table import TableLink
+
+__all__ = [
+    "FALLBACK_NAME",
+    "LINK_NAMES",
+    "LinkEventQueue",
+    "Links",
+    "Loop",
+    "LoopClock",
+    "LoopOptions",
+    "LoopStats",
+    "RealClock",
+    "VirtualClock",
+    "percentile",
+]
+
+LinkName = Literal["table", "robot", "probe"]
+LINK_NAMES: tuple[LinkName, ...] = ("table", "robot", "probe")
+"""The three device links, in the order their commands are issued."""
+
+FALLBACK_NAME = "rotate_oor"
+"""The planner that answers every tick while the configured one is cut off."""
+
+_PROBE_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_.:-")
+_REOPEN_MIN_S = 0.1  # s, first wait before reopening a failed serial link
+_REOPEN_MAX_S = 2.0  # s, longest wait between reopen attempts
+_SETTLE_S = 0.5  # s, longest wait for the last commands' answers when the loop ends
+_SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
+
+
+# ---------------------------------------------------------------------------- clocks
+
+
+class LoopClock(Protocol):
+    """The loop's time source: ``now()`` (s, monotonic) and ``await wait_until(t)``."""
+
+    def now(self) -> float:
+        """Seconds on a monotonic clock."""
+        ...
+
+    async def wait_until(self, t: float) -> None:
+        """Return at ``t`` (s, this clock) or as soon after as possible."""
+        ...
+
+
+class RealClock:
+    """``time.perf_counter``, waited on in three stages so a tick starts within microseconds
+    of its deadline at little CPU cost:
+
+    1. ``asyncio.sleep`` until ``early_s`` before the deadline (the loop serves everything
+       else meanwhile; it wakes up to ~1 ms late: epoll rounds its timeout up to whole ms);
+    2. a blocking ``time.sleep`` (a kernel high-resolution timer, ~0.1 ms late at worst)
+       until ``spin_s`` before it;
+    3. a spin on ``perf_counter`` for the rest.
+
+    The loop is held for at most ``early_s`` per tick (answers that arrive meanwhile wait
+    that long; nothing is lost); the CPU burns only the spin.
+    """
+
+    def __init__(self, early_s: float = 3e-3, spin_s: float = 3e-4) -> None:
+        self.early_s = early_s  # s, the event loop is given back this long before a deadline
+        self.spin_s = spin_s  # s, spun before each deadline
+
+    def now(self) -> float:
+        """``time.perf_counter()`` (s)."""
+        return time.perf_counter()
+
+    async def wait_until(self, t: float) -> None:
+        """Return at ``t`` (s, ``perf_counter``): asyncio sleep, blocking sleep, spin."""
+        delay = t - time.perf_counter() - self.early_s
+        await asyncio.sleep(delay if delay > 0.0 else 0.0)
+        rest = t - time.perf_counter() - self.spin_s
+        if rest > 0.0:
+            time.sleep(rest)
+        while time.perf_counter() < t:
+            pass
+
+
+class VirtualClock:
+    """A clock that jumps to each deadline at once (tests): ``wait_until`` only yields."""
+
+    def __init__(self, t0: float = 0.0) -> None:
+        self.t = t0  # s, virtual time
+
+    def now(self) -> float:
+        """The virtual time (s)."""
+        return self.t
+
+    async def wait_until(self, t: float) -> None:
+        """Jump to ``t`` (never back) and let other tasks run once."""
+        self.t = max(self.t, t)
+        await asyncio.sleep(0)
+
+
+# ---------------------------------------------------------------------------- options, stats
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """Tuning of the loop (s unless noted)."""
+
+    late_after_s: float = 1e-3  # a tick starting later than this after its deadline is late
+    report_every_s: float = 1.0  # least interval between two "late" events
+    samples: int = 10_000  # size of each statistics ring (jitter, work, issue spread)
+    settle_s: float = _SETTLE_S  # wait for the last answers when the loop ends
+
+
+def percentile(values: Iterable[float], q: float) -> float | None:
+    """The ``q``-th percentile (0..100) of ``values``; None when there are none."""
+    a = np.fromiter(values, dtype=float)
+    return float(np.percentile(a, q)) if a.size else None
+
+
+@dataclass
+class LoopStats:
+    """What the loop counted. Rings hold the last ``LoopOptions.samples`` values (s)."""
+
+    samples: int = 10_000
+    ticks: int = 0  # ticks run
+    late: int = 0  # ticks that started more than late_after_s after their deadline
+    skipped: int = 0  # deadlines skipped because the loop fell a whole tick behind
+    misses: int = 0  # ticks whose planner answer missed its deadline
+    fallbacks: int = 0  # ticks answered by rotate_oor (misses, errors, invalid, cut off)
+    cut_off_ticks: int = 0  # ticks the planner was cut off
+    pulses_lost: int = 0  # probe pulses not sent (link busy) or failed: not measured
+    busy: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LINK_NAMES, 0))
+    failures: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LINK_NAMES, 0))
+    max_omega: float = 0.0  # rad/s, largest |ω| commanded
+    max_alpha: float = 0.0  # rad/s², largest |α| commanded
+    max_late_s: float = 0.0  # s, the latest tick start
+    jitter_s: deque[float] = field(init=False)  # s, tick start − deadline
+    work_s: deque[float] = field(init=False)  # s, a tick's work (start to return)
+    spread_s: deque[float] = field(init=False)  # s, between the first and last command issued
+
+    def __post_init__(self) -> None:
+        self.jitter_s = deque(maxlen=self.samples)
+        self.work_s = deque(maxlen=self.samples)
+        self.spread_s = deque(maxlen=self.samples)
+
+    def summary(self) -> dict[str, Any]:
+        """Counters and percentiles (ms) as plain data."""
+        def ms(values: Iterable[float], q: float) -> float | None:
+            p = percentile(values, q)
+            return None if p is None else p * 1e3
+
+        return {
+            "ticks": self.ticks, "late": self.late, "skipped": self.skipped,
+            "misses": self.misses, "fallbacks": self.fallbacks,
+            "cut_off_ticks": self.cut_off_ticks, "pulses_lost": self.pulses_lost,
+            "busy": dict(self.busy),
+            "failures": dict(self.failures),
+            "max_omega_deg_s": math.degrees(self.max_omega),
+            "max_alpha_deg_s2": math.degrees(self.max_alpha),
+            "jitter_p50_ms": ms(self.jitter_s, 50), "jitter_p99_ms": ms(self.jitter_s, 99),
+            "jitter_max_ms": self.max_late_s * 1e3,
+            "work_p99_ms": ms(self.work_s, 99),
+            "spread_p99_ms": ms(self.spread_s, 99),
+            "spread_max_ms": (max(self.spread_s) * 1e3) if self.spread_s else None,
+        }
+
+
+# ---------------------------------------------------------------------------- links
+
+
+@dataclass
+class Links:
+    """The three device links; None for one the cell does not have (nothing is sent to it
+    and its acknowledgement reads null)."""
+
+    table: TableLink | None = None
+    robot: RobotLink | None = None
+    probe: ProbeLink | None = None
+
+
+class LinkEventQueue:
+    """Collects the links' ``on_event(kind, reason)`` calls for the loop (loop thread)."""
+
+    def __init__(self) -> None:
+        self._items: deque[tuple[str, str, str]] = deque()
+
+    def callback(self, link: str) -> Callable[[str, str], None]:
+        """The ``on_event`` callback to give link ``link``."""
+        def on_event(kind: str, reason: str) -> None:
+            self._items.append((link, kind, reason))
+        return on_event
+
+    def put(self, link: str, kind: str, reason: str) -> None:
+        """Queue one event of ``link`` (the loop's own: ``failed``, ``answers``)."""
+        self._items.append((link, kind, reason))
+
+    def drain(self) -> list[tuple[str, str, str]]:
+        """Every ``(link, kind, reason)`` collected since the last call."""
+        out = list(self._items)
+        self._items.clear()
+        return out
+
+
+class BusLike(Protocol):
+    """What the loop needs of :class:`~scand.daemon.bus.Bus`."""
+
+    def drain(self) -> list[Received]: ...
+
+    def publish_state(self, record: Any) -> None: ...
+
+    def publish_event(self, event: Any) -> None: ...
+
+
+@dataclass
+class _Sent:
+    """One command to one link at one tick."""
+
+    issued_s: float | None = None  # s, loop clock when it was handed to the link
+    ok: bool | None = None  # acknowledged; None while in flight (robot: until its ack)
+    error: str | None = None  # why not: "busy", the link's error
+
+
+@dataclass
+class _Issue:
+    """The commands of one tick as they were issued, and what came back."""
+
+    commands: Commands
+    record: dict[str, Any]
+    sent: dict[str, _Sent | None] = field(default_factory=dict)
+    theta_measured: float | None = None  # rad, encoder after the setpoint
+    tasks: list[asyncio.Task[None]] = field(default_factory=list)
+
+
+class _Lane:
+    """One link's task: at most one command in flight."""
+
+    def __init__(self) -> None:
+        self.task: asyncio.Task[None] | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self.task is not None and not self.task.done()
+
+    def start(self, coro: Any, name: str) -> asyncio.Task[None]:
+        self.task = asyncio.create_task(coro, name=name)
+        return self.task
+
+    def chain(self, factory: Callable[[], Any], name: str) -> asyncio.Task[None]:
+        """Run ``factory()`` after the command in flight (control jobs: arm, hold …)."""
+        before = self.task
+
+        async def job() -> None:
+            if before is not None:
+                with contextlib.suppress(BaseException):
+                    await asyncio.shield(before)
+            await factory()
+
+        return self.start(job(), name)
+
+
+# ---------------------------------------------------------------------------- the loop
+
+
+def _probe_path_id(path: str | None, n: int) -> str:
+    """A probe ``ARM`` path id (1–32 of ``A-Z a-z 0-9 _ . : -``) for path number ``n``."""
+    if path and len(path) <= 32 and set(path) <= _PROBE_ID_CHARS:
+        return path
+    return f"path-{n}"
+
+
+class Loop:
+    """The daemon's fixed-rate loop (see the module docstring).
+
+    ``cycle`` holds the scan state, ``runner`` asks the planner, ``bus`` carries samples in and
+    records and events out, ``links`` are the devices and ``link_events`` their event queue.
+    ``clock`` (default :class:`RealClock`) gives time and waits. ``on_publish(kind, payload)``
+    sees every record (``"state"``) and event (``"event"``) published, in order.
+    """
+
+    def __init__(self, cycle: Cycle, runner: PlannerRunner, bus: BusLike, links: Links, *,
+                 link_events: LinkEventQueue | None = None, clock: LoopClock | None = None,
+                 options: LoopOptions | None = None,
+                 on_publish: Callable[[str, dict[str, Any]], None] | None = None) -> None:
+        self.cycle = cycle
+        self.runner = runner
+        self.bus = bus
+        self.links = links
+        self.link_events = link_events or LinkEventQueue()
+        self.clock: LoopClock = clock or RealClock()
+        self.options = options or LoopOptions()
+        self.on_publish = on_publish
+        self.dt = cycle.cell.dt  # s, Δt
+        self.stats = LoopStats(self.options.samples)
+        self.up: dict[str, bool] = {name: getattr(links, name) is not None
+                                    for name in LINK_NAMES}
+        self._lanes: dict[str, _Lane] = {name: _Lane() for name in LINK_NAMES}
+        self._control: set[asyncio.Task[None]] = set()
+        self._reopen: dict[str, asyncio.Task[None]] = {}
+        self._pending: tuple[Commands, dict[str, Any]] | None = None  # for the next tick
+        self._inflight: _Issue | None = None  # issued, its record not yet published
+        self._path_maps: object = None  # the cycle's map of the path being run
+        self._paths = 0  # paths started
+        self._armed = False  # the probe is armed for the current path
+        self._path_open = False  # a path is running (not done, not cut)
+        self.last_path_end: str | None = None  # how the last path ended: "done" or "cut"
+        self._stopping = False
+        self._final = False  # the rest command is pending: the next tick is the last
+        self._prev_work_s = 0.0
+        self._late_unreported = 0
+        self._last_late_report = -math.inf
+        self._late_report: tuple[float, int, float] | None = None  # to publish this tick
+        self._log = structlog.get_logger("scand.daemon.loop")
+
+    # ------------------------------------------------------------------ running
+
+    async def run(self, stop: asyncio.Event) -> LoopStats:
+        """Tick until ``stop`` is set and the table is at rest; then hold, stop, disarm."""
+        due: float | None = self.clock.now()
+        try:
+            while due is not None:
+                await self.clock.wait_until(due)
+                due = await self.tick(due, stop)
+        finally:
+            await self._shutdown()
+        return self.stats
+
+    async def tick(self, due: float, stop: asyncio.Event | None = None) -> float | None:
+        """Run the tick due at ``due`` (s); return the next one's deadline, None at the end."""
+        start = self.clock.now()
+        self.stats.ticks += 1
+        due = self._account_lateness(start, due)
+        for _ in range(_SETTLE_YIELDS):  # an answer already read finishes its task first
+            if not any(lane.busy for lane in self._lanes.values()):
+                break
+            await asyncio.sleep(0)
+        issue = self._issue()
+        if issue is not None and issue.tasks:
+            await asyncio.sleep(0)  # let the three tasks write their commands now
+        if self._late_report is not None:  # said after the commands went out
+            self._report_late(*self._late_report)
+            self._late_report = None
+        previous, self._inflight = self._inflight, issue
+        if previous is not None:
+            self._publish_record(previous, issue)
+        self._handle_link_events()
+        if self._final:
+            await self._settle(issue)
+            if issue is not None:
+                self._inflight = None
+                self._publish_record(issue, None)
+            return None
+        if stop is not None and stop.is_set() and not self._stopping:
+            self._begin_stop()
+        await self._plan()
+        if self._stopping and self.cycle.table.omega == 0.0 and self.cycle.move is None:
+            self._final = True
+        self._prev_work_s = self.clock.now() - start
+        self.stats.work_s.append(self._prev_work_s)
+        return due + self.dt
+
+    def _account_lateness(self, start: float, due: float) -> float:
+        """Count and report a late start; skip whole missed deadlines. The deadline run."""
+        late = start - due
+        skipped = 0
+        if late >= self.dt:
+            skipped = int(late // self.dt)
+            due += skipped * self.dt
+            late = start - due
+            self.stats.skipped += skipped
+        self.stats.jitter_s.append(late)
+        self.stats.max_late_s = max(self.stats.max_late_s, late + skipped * self.dt)
+        if late > self.options.late_after_s or skipped:
+            self.stats.late += 1
+            self._late_unreported += 1
+            if skipped or start - self._last_late_report >= self.options.report_every_s:
+                self._late_report = (late, skipped, start)
+        return due
+
+    def _report_late(self, late: float, skipped: int, now: float) -> None:
+        n, self._late_unreported = self._late_unreported, 0
+        self._last_late_report = now
+        why = (f"loop tick {self.stats.ticks} started {late * 1e3:.2f} ms after its deadline; "
+               f"the previous tick's work took {self._prev_work_s * 1e3:.2f} ms")
+        if skipped:
+            why += f"; {skipped} deadline{'s' if skipped > 1 else ''} skipped (fell behind)"
+        if n > 1:
+            why += f" ({n} late ticks since the last report)"
+        self.publish_event({"kind": "late", "seq": None, "reason": why,
+                             "late_ms": late * 1e3, "skipped": skipped})
+
+    # ------------------------------------------------------------------ issuing
+
+    def _issue(self) -> _Issue | None:
+        """Start the pending commands, one task per link (they run at the next await)."""
+        if self._pending is None:
+            return None
+        commands, record = self._pending
+        self._pending = None
+        issue = _Issue(commands, record)
+        st = self.stats
+        st.max_omega = max(st.max_omega, abs(commands.omega))
+        st.max_alpha = max(st.max_alpha, abs(commands.alpha))
+        jobs = {  # in issue order: the cheapest and most time-critical first
+            "probe": (self._probe_job if self.links.probe is not None
+                      and commands.pulse_seq is not None else None),
+            "robot": (self._robot_job if self.links.robot is not None
+                      and commands.q is not None else None),
+            "table": self._table_job if self.links.table is not None else None,
+        }
+        for name, job in jobs.items():
+            if job is None:
+                issue.sent[name] = None
+                continue
+            sent = _Sent()
+            issue.sent[name] = sent
+            lane = self._lanes[name]
+            if lane.busy:
+                sent.ok, sent.error = False, "busy with an earlier command"
+                st.busy[name] += 1
+                continue
+            issue.tasks.append(lane.start(job(issue, sent), f"scand-{name}-{commands.tick}"))
+        return issue
+
+    async def _table_job(self, issue: _Issue, sent: _Sent) -> None:
+        table = self.links.table
+        assert table is not None
+        c = issue.commands
+        sent.issued_s = self.clock.now()
+        try:
+            await table.setpoint(c.tick, c.theta, c.omega, c.alpha)
+            sent.ok = True
+            issue.theta_measured = (await table.encoder()).theta_rad
+        except (LinkError, ValueError) as exc:
+            self._lane_failed("table", sent, exc)
+            return
+        self._lane_ok("table")
+
+    async def _robot_job(self, issue: _Issue, sent: _Sent) -> None:
+        robot = self.links.robot
+        assert robot is not None
+        c = issue.commands
+        assert c.q is not None
+        sent.issued_s = self.clock.now()
+        try:
+            await robot.send_target(c.tick, c.q.tolist(), c.tick * self.dt)
+        except (LinkError, ValueError) as exc:
+            self._lane_failed("robot", sent, exc)
+
+    async def _probe_job(self, issue: _Issue, sent: _Sent) -> None:
+        probe = self.links.probe
+        assert probe is not None
+        c = issue.commands
+        assert c.pulse_seq is not None
+        sent.issued_s = self.clock.now()
+        try:
+            await probe.pulse(c.pulse_seq, c.tick)
+        except (LinkError, ValueError) as exc:
+            self._lane_failed("probe", sent, exc)
+            return
+        sent.ok = True
+        self._lane_ok("probe")
+
+    def _lane_failed(self, name: str, sent: _Sent, exc: Exception) -> None:
+        sent.ok = False
+        sent.error = f"{type(exc).__name__}: {exc}"
+        self.stats.failures[name] += 1
+        self.link_events.put(name, "failed", str(exc) or type(exc).__name__)
+
+    def _lane_ok(self, name: str) -> None:
+        if not self.up[name]:
+            self.link_events.put(name, "answers", f"{name} link answers again")
+
+    async def _settle(self, issue: _Issue | None) -> None:
+        """Wait (at most ``settle_s``) for the answers to the last commands."""
+        if issue is None or not issue.tasks:
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(asyncio.gather(*issue.tasks, return_exceptions=True),
+                                   self.options.settle_s)
+        robot = self.links.robot
+        if robot is not None and issue.commands.q is not None:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.options.settle_s):
+                    while robot.connected and robot.ack_for(issue.commands.tick) is None:
+                        await asyncio.sleep(0.001)
+
+    # ------------------------------------------------------------------ records
+
+    def _publish_record(self, issue: _Issue, following: _Issue | None) -> None:
+        """The state record of ``issue``'s tick with what came back (SPEC section 4).
+
+        ``alpha`` is the acceleration from this tick to the next, ``(ω[T+1] − ω[T]) / Δt``
+        from the ``following`` tick's commands (the planned α on a planned step; the
+        commands' own α is the one that led to the tick, as the table's feed-forward);
+        0 after the last tick (the table rests).
+        """
+        record = dict(issue.record)
+        c = issue.commands
+        omega_next = c.omega if following is None else following.commands.omega
+        record["alpha"] = math.degrees((omega_next - c.omega) / self.dt)
+        acks: dict[str, bool | None] = {}
+        for name in LINK_NAMES:
+            sent = issue.sent.get(name)
+            acks[name] = None if sent is None else bool(sent.ok)
+        q_measured = None
+        robot = self.links.robot
+        if robot is not None:
+            ack = robot.ack_for(c.tick) if c.q is not None else None
+            sent = issue.sent.get("robot")
+            if sent is not None and sent.ok is None:
+                acks["robot"] = ack is not None and ack.ok
+            if ack is not None:
+                q_measured = ack.q_actual_rad
+            elif (actual := robot.actual_q()) is not None and actual.age_s < 2.0 * self.dt:
+                q_measured = actual.q_rad
+        record["theta_measured"] = (None if issue.theta_measured is None
+                                    else math.degrees(issue.theta_measured))
+        record["q_measured"] = None if q_measured is None else [math.degrees(v)
+                                                                for v in q_measured]
+        record["acks"] = acks
+        issued = [s.issued_s for s in issue.sent.values()
+                  if s is not None and s.issued_s is not None]
+        if len(issued) > 1:
+            self.stats.spread_s.append(max(issued) - min(issued))
+        probe_sent = issue.sent.get("probe")
+        if probe_sent is not None and probe_sent.error is not None:
+            self.stats.pulses_lost += 1
+            self.publish_event({"kind": "not_measured", "seq": c.pulse_seq,
+                                "reason": f"probe pulse not fired: {probe_sent.error}"})
+        if robot is not None and (ack := robot.ack_for(c.tick)) is not None and not ack.ok:
+            self.publish_event({"kind": "nak", "link": "robot", "seq": c.pulse_seq,
+                                 "reason": f"robot refused the target of tick {c.tick}: "
+                                           f"{ack.reason}"})
+        try:
+            self.bus.publish_state(record)
+        except BusError as exc:
+            self._log.warning("state record not published", error=str(exc))
+        if self.on_publish is not None:
+            self.on_publish("state", record)
+
+    def publish_event(self, event: dict[str, Any]) -> None:
+        """Publish ``event`` (``kind``, ``reason``, ``seq`` …) on the bus with the tick."""
+        event.setdefault("seq", None)
+        event["tick"] = self.cycle.tick
+        try:
+            self.bus.publish_event(event)
+        except BusError as exc:
+            self._log.warning("event not published", kind=event.get("kind"), error=str(exc))
+        if event["kind"] in ("link_down", "path_cut", "cut_off", "stalled", "late"):
+            self._log.warning(event["kind"], **{k: v for k, v in event.items() if k != "kind"})
+        else:
+            self._log.info(event["kind"], **{k: v for k, v in event.items() if k != "kind"})
+        if self.on_publish is not None:
+            self.on_publish("event", event)
+
+    # ------------------------------------------------------------------ link health
+
+    def _handle_link_events(self) -> None:
+        """Turn link events and lane failures, in the order they happened, into events,
+        cuts and reconnects."""
+        for name, kind, reason in self.link_events.drain():
+            if kind in ("link_down", "failed"):
+                self._link_down(name, reason)
+            elif kind in ("link_up", "answers"):
+                self._link_up(name, reason)
+            else:
+                self.publish_event({"kind": kind, "link": name, "reason": reason})
+
+    def _link_down(self, name: str, reason: str) -> None:
+        if self.up.get(name):
+            self.up[name] = False
+            self.publish_event({"kind": "link_down", "link": name, "reason": reason})
+        cut = self.cycle.abort(f"{name} link down: {reason}")
+        if cut is not None:
+            self._path_ended(cut)
+        link = getattr(self.links, name)
+        if name != "robot" and link is not None and not link.is_open and not self._stopping:
+            task = self._reopen.get(name)
+            if task is None or task.done():
+                self._reopen[name] = asyncio.create_task(self._reopen_link(name, link),
+                                                         name=f"scand-reopen-{name}")
+
+    def _link_up(self, name: str, reason: str) -> None:
+        if self.up.get(name) or getattr(self.links, name) is None:
+            return
+        self.up[name] = True
+        self.publish_event({"kind": "link_up", "link": name, "reason": reason})
+        robot = self.links.robot
+        if name == "robot" and robot is not None and (actual := robot.actual_q()) is not None:
+            self.cycle.q_cmd = np.array(actual.q_rad, dtype=float)  # the arm held there
+
+    async def _reopen_link(self, name: str, link: Any) -> None:
+        """Reopen a failed serial link with back-off until it answers (it reports link_up)."""
+        wait_s = _REOPEN_MIN_S
+        while not link.is_open and not self._stopping:
+            await asyncio.sleep(wait_s)
+            try:
+                await link.open()
+            except LinkError as exc:
+                self._log.info("reopen failed", link=name, error=str(exc))
+                wait_s = min(_REOPEN_MAX_S, 2.0 * wait_s)
+
+    # ------------------------------------------------------------------ planning
+
+    async def _plan(self) -> None:
+        """drain → begin → ask → finish: the next tick's commands; this tick's events."""
+        cycle = self.cycle
+        received = self.bus.drain()
+        arrivals = [] if self._stopping else [item for r in received for item in r.items]
+        ctx = cycle.begin(arrivals)
+        self._track_path_start()
+        cut_off = False
+        if ctx is None:
+            out = cycle.finish(None)
+        else:
+            cut_off = self.runner.cut_off
+            answer = await self.runner.ask(ctx)
+            out = cycle.finish(answer.answer, missed=answer.missed, error=answer.error)
+        record = out.record
+        if record["fallback"]:
+            self.stats.fallbacks += 1
+        if record["missed"]:
+            self.stats.misses += 1
+        if cut_off:
+            self.stats.cut_off_ticks += 1
+            record["planner"] = FALLBACK_NAME
+        record["cut_off"] = cut_off
+        self._pending = (out.commands, record)
+        for event in self.runner.take_events():
+            self.publish_event(event)
+        for event in out.events:
+            if cut_off and event.get("kind") == "fallback":
+                continue  # said once by the cut_off event; every record says fallback
+            self.publish_event(dict(event))
+        if self._path_open and cycle.path_done:
+            self._path_ended(None)
+
+    def _track_path_start(self) -> None:
+        """A new path: arm the probe for it."""
+        maps = self.cycle.maps
+        if maps is None or maps is self._path_maps:
+            return
+        self._path_maps = maps
+        self._paths += 1
+        self._path_open = True
+        robot = self.links.robot
+        if robot is not None and self.up["robot"] and (actual := robot.actual_q()) is not None:
+            self.cycle.q_cmd = np.array(actual.q_rad, dtype=float)  # where the arm stands
+        probe = self.links.probe
+        if probe is None:
+            return
+        assembler = self.cycle.assembler
+        path_id = _probe_path_id(assembler.path_id, self._paths)
+        expected = len(assembler)  # the slots known now (a live path may grow)
+
+        async def arm() -> None:
+            try:
+                if self._armed:
+                    await probe.disarm()
+                await probe.arm(path_id, expected)
+                self._armed = True
+            except LinkError as exc:
+                self.link_events.put("probe", "failed", f"ARM {path_id}: {exc}")
+
+        self._control_job("probe", arm)
+
+    def _path_ended(self, cut: dict[str, Any] | None) -> None:
+        """The path is done or cut: report the cut, hold the arm, disarm the probe."""
+        self._path_open = False
+        self.last_path_end = "done" if cut is None else "cut"
+        if cut is not None:
+            self.publish_event(cut)
+            robot = self.links.robot
+            if robot is not None and self.up["robot"]:
+                reason = cut["reason"]
+
+                async def hold() -> None:
+                    with contextlib.suppress(LinkError):
+                        await robot.hold(reason)
+
+                self._control_job("robot", hold)
+        probe = self.links.probe
+        if probe is not None and self._armed and self.up["probe"]:
+            async def disarm() -> None:
+                try:
+                    result = await probe.disarm()
+                except LinkError as exc:
+                    self.link_events.put("probe", "failed", f"DISARM: {exc}")
+                    return
+                self._armed = False
+                self.publish_event({
+                    "kind": "probe_count", "count": result.count, "sent": result.sent,
+                    "reason": f"probe registered {result.count} of {result.sent} pulses sent",
+                })
+
+            self._control_job("probe", disarm)
+
+    def _control_job(self, name: str, factory: Callable[[], Any]) -> None:
+        task = self._lanes[name].chain(factory, f"scand-{name}-control")
+        self._control.add(task)
+        task.add_done_callback(self._control_done)
+
+    def _control_done(self, task: asyncio.Task[None]) -> None:
+        self._control.discard(task)
+        if not task.cancelled() and (exc := task.exception()) is not None:
+            self._log.warning("link control job failed", task=task.get_name(), error=repr(exc))
+
+    # ------------------------------------------------------------------ stopping
+
+    def _begin_stop(self) -> None:
+        self._stopping = True
+        cut = self.cycle.abort("scand is stopping")
+        if cut is not None:
+            self._path_ended(cut)
+
+    async def _shutdown(self) -> None:
+        """After the last tick: hold the arm, stop the table, disarm; end every task."""
+        self._stopping = True
+        for task in self._reopen.values():
+            task.cancel()
+        robot, table, probe = self.links.robot, self.links.table, self.links.probe
+        if robot is not None and self.up["robot"]:
+            self._control_job("robot", lambda: robot.hold("scand stopped"))
+        if table is not None and self.up["table"]:
+            self._control_job("table", table.stop)
+        if probe is not None and self._armed and self.up["probe"]:
+            self._control_job("probe", probe.disarm)
+        tasks = [*self._control, *self._reopen.values(),
+                 *(lane.task for lane in self._lanes.values() if lane.task is not None)]
+        if tasks:
+            _, pending = await asyncio.wait(tasks, timeout=self.options.settle_s + 0.5)
+            for task in pending:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+        self._handle_shutdown_events()
+
+    def _handle_shutdown_events(self) -> None:
+        for name, kind, reason in self.link_events.drain():
+            self._log.info("link event at shutdown", link=name, kind=kind, reason=reason)

@@ -1,0 +1,1 @@
+"""Operations: logging set-up (and, beside it, what running scand as a service needs)."""

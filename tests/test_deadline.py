@@ -1,0 +1,298 @@
+"""The planner deadline: misses, late answers, cut-off, errors — and exactly one fallback tick
+per missed tick in the loop.
+
+Deterministic: a slow planner blocks on a ``threading.Event`` the test controls (never on
+``time.sleep``), and the loop runs on a virtual clock that jumps from deadline to deadline.
+No device links here (``Links()``: the cell without devices); the devices are in
+``test_daemon.py``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+
+from scand.cell import Cell, default_cell
+from scand.daemon.bus import Received
+from scand.daemon.cycle import Cycle
+from scand.daemon.deadline import Answer, PlannerRunner
+from scand.daemon.loop import Links, Loop, VirtualClock
+from scand.maps import MapCache
+from scand.patterns import generate, to_locations
+from scand.planning.fallback import rotate_out_of_range
+from scand.planning.interface import StepContext, StepResult, TableState
+
+CELL = default_cell()
+BUDGET_S = 0.2  # s, the planner's budget in these tests (wide: a loaded machine)
+WAIT_S = 5.0  # s, longest wait for a thread before the test fails
+
+
+class Gate:
+    """A planner that answers rotate_oor, but blocks on chosen calls until released."""
+
+    name: ClassVar[str] = "gate"
+    description: ClassVar[str] = "test planner that blocks when told"
+
+    def __init__(self, block_calls: set[int] | None = None, *, forever: bool = False) -> None:
+        self.block_calls = block_calls or set()
+        self.forever = forever
+        self.release = threading.Event()
+        self.blocked = threading.Event()  # set while a call is blocked
+        self.calls = 0
+        self.resets = 0
+        self.seen: list[StepContext] = []
+        self.on_block: Callable[[], None] | None = None
+
+    def reset(self, state: TableState) -> None:
+        self.resets += 1
+
+    def step(self, ctx: StepContext) -> StepResult:
+        self.calls += 1
+        self.seen.append(ctx)
+        if self.forever or self.calls in self.block_calls:
+            if self.on_block is not None:
+                self.on_block()
+            self.blocked.set()
+            assert self.release.wait(WAIT_S), "the test never released the planner"
+            self.blocked.clear()
+        return rotate_out_of_range(ctx)
+
+
+class Raiser(Gate):
+    def step(self, ctx: StepContext) -> StepResult:
+        self.calls += 1
+        raise ValueError("boom")
+
+
+def _context(n: int = 12, k: int = 0) -> StepContext:
+    poses = generate("hold", steps=n, yaw=40.0)
+    return StepContext(CELL, MapCache(CELL, poses), k, TableState(0.0, 0.0))
+
+
+@pytest.fixture
+def runners() -> Any:
+    made: list[tuple[PlannerRunner, Gate]] = []
+
+    def make(planner: Gate, **kw: Any) -> PlannerRunner:
+        runner = PlannerRunner(planner, kw.pop("budget_s", BUDGET_S), **kw)
+        made.append((runner, planner))
+        return runner
+
+    yield make
+    for runner, planner in made:
+        planner.release.set()
+        assert runner.close(WAIT_S), "planner thread did not end"
+
+
+async def test_answer_in_time_on_a_mirror_of_the_map(runners: Any) -> None:
+    planner = Gate()
+    runner = runners(planner)
+    ctx = _context()
+    answer = await runner.ask(ctx)
+    assert isinstance(answer, Answer)
+    result, missed, error = answer
+    assert isinstance(result, StepResult)
+    assert not missed
+    assert error is None
+    seen = planner.seen[0]
+    assert seen.maps is not ctx.maps  # the planner's own copy: no map shared between threads
+    assert isinstance(seen.maps, MapCache)
+    assert len(seen.maps) == len(ctx.maps)
+    np.testing.assert_array_equal(seen.maps.columns(0, 5), ctx.maps.columns(0, 5))
+    assert seen.deadline_s == BUDGET_S
+    assert (runner.asked, runner.answered, runner.misses) == (1, 1, 0)
+
+
+async def test_a_slow_step_misses_exactly_the_ticks_it_takes(runners: Any) -> None:
+    planner = Gate(block_calls={2})
+    runner = runners(planner)
+    ctx = _context()
+    answers = [await runner.ask(ctx)]  # tick 1: in time
+    answers.append(await runner.ask(ctx))  # tick 2: blocks -> the deadline passes
+    assert planner.blocked.wait(WAIT_S)
+    t0 = time.perf_counter()
+    answers += [await runner.ask(ctx), await runner.ask(ctx)]  # ticks 3, 4: still busy
+    busy_s = time.perf_counter() - t0
+    planner.release.set()  # the step took "3 ticks"
+    assert await runner.idle(WAIT_S)
+    answers.append(await runner.ask(ctx))  # tick 5: in time again
+    missed = [a.missed for a in answers]
+    assert missed == [False, True, True, True, False]
+    assert all(a.answer is None for a in answers[1:4])
+    assert all(a.error is None for a in answers)
+    assert planner.calls == 3  # a busy tick never asks (nor queues) the planner
+    assert busy_s < BUDGET_S  # a busy tick does not even wait its budget
+    assert (runner.misses, runner.busy_misses, runner.late_answers) == (3, 2, 1)
+    assert not runner.cut_off
+
+
+async def test_a_hung_planner_is_cut_off_and_never_stalls(runners: Any) -> None:
+    planner = Gate(forever=True)
+    runner = runners(planner, cutoff_after=5)
+    ctx = _context()
+    answers = [await runner.ask(ctx) for _ in range(5)]
+    assert [a.missed for a in answers] == [True] * 5
+    assert runner.cut_off
+    events = runner.take_events()
+    assert [e["kind"] for e in events] == ["cut_off"]
+    assert "5 consecutive" in events[0]["reason"]
+    t0 = time.perf_counter()
+    later = [await runner.ask(ctx) for _ in range(50)]
+    assert time.perf_counter() - t0 < BUDGET_S  # cut off: not even asked
+    assert all(a.answer is None and not a.missed and a.error and "cut off" in a.error
+               for a in later)
+    assert planner.calls == 1
+    runner.reset(TableState(0.0, 0.0))  # a new path asks the planner again …
+    assert not runner.cut_off
+    assert [e["kind"] for e in runner.take_events()] == ["planner_restored"]
+    again = await runner.ask(ctx)  # … which is still hung: a miss at once
+    assert again.missed
+    assert runner.consecutive_misses == 1
+    assert not runner.close(0.05)  # still computing: left behind, close does not hang
+    planner.release.set()  # (the fixture waits for the thread to end)
+
+
+async def test_a_raising_planner_gives_an_error_not_a_miss(runners: Any) -> None:
+    planner = Raiser()
+    runner = runners(planner, cutoff_after=2)
+    ctx = _context()
+    for _ in range(4):
+        answer = await runner.ask(ctx)
+        assert answer == Answer(None, False, "raised ValueError: boom")
+    assert runner.errors == 4
+    assert runner.misses == 0
+    assert not runner.cut_off
+
+
+def test_runner_rejects_bad_budgets() -> None:
+    with pytest.raises(ValueError, match="budget_s"):
+        PlannerRunner(Gate(), 0.0)
+    with pytest.raises(ValueError, match="cutoff_after"):
+        PlannerRunner(Gate(), 0.1, cutoff_after=-1)
+
+
+# ------------------------------------------------------------------ the loop, virtual time
+
+
+class MemoryBus:
+    """The loop's bus side without Zenoh: samples in, records and events collected."""
+
+    def __init__(self) -> None:
+        self.inbox: list[Received] = []
+        self.states: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+
+    def drain(self) -> list[Received]:
+        out, self.inbox = self.inbox, []
+        return out
+
+    def publish_state(self, record: Any) -> None:
+        self.states.append(record)
+
+    def publish_event(self, event: Any) -> None:
+        self.events.append(event)
+
+
+class SteppedClock(VirtualClock):
+    """Virtual time; releases the gate's blocked call once time reaches ``release_at``."""
+
+    def __init__(self) -> None:
+        super().__init__(100.0)
+        self.release_at: float | None = None
+        self.gate: Gate | None = None
+        self.runner: PlannerRunner | None = None
+
+    async def wait_until(self, t: float) -> None:
+        await super().wait_until(t)
+        if self.release_at is not None and self.t >= self.release_at - 1e-9:
+            assert self.gate is not None
+            assert self.runner is not None
+            self.release_at = None
+            self.gate.release.set()
+            assert await self.runner.idle(WAIT_S)
+
+
+def _hold_cell(dt: float) -> Cell:
+    import msgspec
+
+    from scand.config import default_config
+
+    return Cell.from_config(msgspec.structs.replace(default_config().cell, dt=dt))
+
+
+async def test_loop_one_fallback_tick_per_missed_tick() -> None:
+    dt = 0.05
+    cell = _hold_cell(dt)
+    gate = Gate(block_calls={6})
+    clock = SteppedClock()
+    gate.on_block = lambda: setattr(clock, "release_at", clock.t + 3 * dt)  # "3 ticks' worth"
+    runner = PlannerRunner(gate, 0.5, name="gate")  # s: wide, only the blocked step misses
+    clock.gate, clock.runner = gate, runner
+    cycle = Cycle(cell, "gate")
+    cycle.bind_planner(runner)  # type: ignore[arg-type]
+    bus = MemoryBus()
+    locations = to_locations(generate("hold", steps=30, yaw=40.0), path_id="p1", dt=dt)
+    bus.inbox.append(Received(list(locations), 100.0, "test/toolpath", "json"))
+    stop = asyncio.Event()
+
+    def on_publish(kind: str, payload: dict[str, Any]) -> None:
+        if kind == "event" and payload["kind"] == "path_done":
+            stop.set()
+
+    loop = Loop(cycle, runner, bus, Links(), clock=clock, on_publish=on_publish)
+    try:
+        stats = await asyncio.wait_for(loop.run(stop), 30.0)
+    finally:
+        gate.release.set()
+        assert runner.close(WAIT_S)
+    states = bus.states
+    missed = [r["tick"] for r in states if r["missed"]]
+    fallback = [r["tick"] for r in states if r["fallback"]]
+    assert len(missed) == 3
+    assert missed == list(range(missed[0], missed[0] + 3))
+    assert fallback == missed  # exactly one fallback tick per missed tick, nothing else
+    assert stats.misses == stats.fallbacks == 3
+    assert [e["kind"] for e in bus.events].count("fallback") == 3
+    assert cycle.measured == 30
+    assert cycle.not_measured == 0
+    assert stats.late == 0
+    assert stats.skipped == 0
+    ticks = [r["tick"] for r in states]
+    assert ticks == list(range(1, len(ticks) + 1))  # every tick's record, once, in order
+    w_max, a_max = math.degrees(cell.omega_max), math.degrees(cell.alpha_max)
+    for r in states:
+        assert abs(r["omega"]) <= w_max + 1e-9
+        assert abs(r["alpha"]) <= a_max + 1e-6
+        assert r["acks"] == {"table": None, "robot": None, "probe": None}  # no devices
+    assert states[-1]["omega"] == 0.0  # stopped at rest
+
+
+async def test_loop_skips_deadlines_it_fell_behind() -> None:
+    dt = 0.05
+    cell = _hold_cell(dt)
+    clock = VirtualClock(0.0)
+    runner = PlannerRunner(Gate(), BUDGET_S)
+    cycle = Cycle(cell, "gate")
+    bus = MemoryBus()
+    loop = Loop(cycle, runner, bus, Links(), clock=clock)
+    try:
+        assert await loop.tick(0.0) == pytest.approx(dt)
+        clock.t = dt + 2.5 * dt  # a stall of 2.5 ticks: deadlines 1 and 2 are gone
+        nxt = await loop.tick(dt)
+        assert nxt == pytest.approx(4 * dt)  # no burst: the next deadline is in the future
+        assert loop.stats.skipped == 2
+        assert loop.stats.late == 1
+        assert loop.stats.jitter_s[-1] == pytest.approx(0.5 * dt)
+        late = [e for e in bus.events if e["kind"] == "late"]
+        assert len(late) == 1
+        assert "2 deadlines skipped" in late[0]["reason"]
+    finally:
+        await loop._shutdown()
+        assert runner.close(WAIT_S)
