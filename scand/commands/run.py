@@ -1,8 +1,10 @@
 """``scand run``: the daemon, or (``--sim``) the whole cell simulated with a scan-path generator.
 
-``scand run --config PATH`` runs the daemon with the devices the config names until SIGTERM or
-SIGINT, then brings the table to rest, holds the arm and exits 0. ``scand run --sim [--pattern
-NAME] [--steps N] [--planner NAME] [--rate HZ] [--picture PATH]`` runs the demo
+``scand run [--config PATH]`` runs the daemon with the devices the config names (without
+``--config``: ``/etc/scand/scand.toml`` where it exists, else the built-in default cell) until
+SIGTERM or SIGINT, then brings the table to rest, holds the arm and exits 0.
+``scand run --sim [--pattern NAME] [--steps N] [--planner NAME] [--rate HZ] [--picture PATH]``
+runs the demo
 (:mod:`scand.daemon.demo`): the three simulators, a generator publishing a built-in pattern
 over a second Zenoh session, live progress, a summary and a picture; it exits 0 when the scan
 completed. Exit codes: 0 done, 1 a device or the bus failed (or the demo's scan did not
@@ -17,6 +19,7 @@ import contextlib
 import signal
 import sys
 from collections.abc import Awaitable
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from scand.commands.common import EXIT_CONFIG, add_config_argument, die
@@ -54,6 +57,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: Where the daemon reads its config when ``--config`` is not given (the unit installs it).
+SYSTEM_CONFIG = Path("/etc/scand/scand.toml")
+
+
+def config_path(given: str | None, *, sim: bool) -> str | None:
+    """The config to load: ``--config``, else (not --sim) the system config when it exists,
+    else None (the built-in default cell)."""
+    if given is not None:
+        return given
+    if not sim and SYSTEM_CONFIG.is_file():
+        return str(SYSTEM_CONFIG)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from scand.config import ConfigError, load_config
     from scand.daemon.demo import DEFAULT_PATTERN, DEFAULT_PICTURE, DEFAULT_STEPS, demo_config
@@ -66,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 1:
         return die(f"--steps: must be ≥ 1, got {args.steps}", EXIT_USAGE)
     try:
-        config = demo_config(load_config(args.config), rate_hz=args.rate, planner=args.planner)
+        config = demo_config(load_config(config_path(args.config, sim=args.sim)),
+                             rate_hz=args.rate, planner=args.planner)
     except ConfigError as exc:
         return die(str(exc), EXIT_CONFIG)
     except ValueError as exc:
