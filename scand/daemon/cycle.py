@@ -50,9 +50,11 @@ KEEP_BEHIND = 8
 class Commands:
     """What the three links are told for tick ``tick`` (radians inside).
 
-    ``theta``, ``omega``, ``alpha``: the table's setpoint at that tick (rad, rad/s) and the
-    acceleration from it on (rad/s²); ``q``: the arm's joint target (rad) or None to hold
-    where it is; ``pulse_seq``: the location the probe measures then, or None.
+    ``theta``, ``omega``: the table's setpoint at that tick (rad, rad/s); ``alpha`` (rad/s²):
+    the acceleration of the tick that ends at this setpoint (the next one is not planned yet
+    when it is issued; the loop's state record carries SPEC's "from this tick to the next");
+    ``q``: the arm's joint target (rad) or None to hold where it is; ``pulse_seq``: the
+    location the probe measures then, or None.
     """
 
     tick: int
