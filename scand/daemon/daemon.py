@@ -18,6 +18,11 @@ closing what it opened (in reverse) whatever happens:
 
 Then the links are closed, then the simulators, then the bus. Signals are the caller's
 business (``scand run`` sets ``stop_event`` on SIGTERM and SIGINT).
+
+Under systemd (``NOTIFY_SOCKET`` set, :mod:`scand.ops.sdnotify`) the daemon says
+``READY=1`` once the bus is open and the links are up, just before the first tick; the loop
+pings ``WATCHDOG=1`` while its ticks run on time and updates ``STATUS=`` at most once a
+second; ``STOPPING=1`` goes out when the stop is seen, before the table brakes.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from scand.daemon.loop import LinkEventQueue, Links, Loop, LoopClock, LoopOption
 from scand.links.probe import open_probe_link
 from scand.links.robot import open_robot_link
 from scand.links.table import open_table_link
+from scand.ops.sdnotify import Heartbeat, Notifier
 from scand.planning.interface import Planner, PlannerError, TableState
 
 if TYPE_CHECKING:
@@ -211,6 +217,7 @@ async def run_daemon(
     loop_options: LoopOptions | None = None,
     on_publish: Callable[[str, dict[str, Any]], None] | None = None,
     on_ready: Callable[[Running], None] | None = None,
+    notifier: Notifier | None = None,
 ) -> DaemonSummary:
     """Run the daemon of ``config`` until ``stop_event`` is set (see the module docstring).
 
@@ -220,7 +227,8 @@ async def run_daemon(
     ``cutoff_after``: consecutive misses that cut the planner off for the path.
     ``robot_q0_rad``: where a simulated arm starts (rad; default all zero). ``on_publish``
     sees every record and event the loop publishes; ``on_ready(running)`` is called once
-    everything is up, just before the first tick.
+    everything is up, just before the first tick. ``notifier``: where the systemd
+    notifications go (default ``Notifier.from_env()``: a no-op outside systemd).
 
     Raises :class:`~scand.planning.interface.PlannerError` (unknown or broken planner),
     :class:`~scand.config.ConfigError` or :class:`~scand.daemon.bus.BusError` (Zenoh does not
@@ -242,6 +250,9 @@ async def run_daemon(
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     async with contextlib.AsyncExitStack() as stack:
         stack.callback(sys.setswitchinterval, switch_interval)
+        if notifier is None:
+            notifier = Notifier.from_env()
+            stack.callback(notifier.close)
         bus = Bus(config.zenoh, config.key_prefix, dt=cell.dt,
                   queue_size=config.daemon.queue_size)
         stack.push_async_callback(bus.close)
@@ -278,13 +289,17 @@ async def run_daemon(
                 on_publish(kind, payload)
 
         links = Links(table=table, robot=robot, probe=probe)
+        heartbeat = Heartbeat(notifier, period_s=cell.dt,
+                              status=lambda: _service_status(loop)) if notifier.enabled else None
         loop = Loop(cycle, runner, bus, links, link_events=link_events, clock=clock,
-                    options=loop_options, on_publish=publish)
+                    options=loop_options, on_publish=publish, heartbeat=heartbeat)
         loop.publish_event({"kind": "started", "reason": _start_reason(
             name, cell, devices, table, robot, probe, theta0)})
         if on_ready is not None:
             on_ready(Running(config, cell, cycle, runner, loop, bus, links, robot_sim,
                              table_sim, probe_sim))
+        if heartbeat is not None:
+            heartbeat.ready(f"running: planner {name}, Δt {cell.dt * 1e3:g} ms")
         wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             stats = await loop.run(stop_event)
@@ -306,6 +321,20 @@ async def run_daemon(
         )
         log.info("scand stopped", ticks=stats.ticks, cpu_percent=round(summary.cpu_percent, 1))
     return summary
+
+
+def _service_status(loop: Loop) -> str:
+    """The live ``STATUS=`` line: the path and its seq, misses, fallbacks, late ticks, links
+    down."""
+    cycle, st = loop.cycle, loop.stats
+    if cycle.path_done:
+        where = "idle, waiting for a toolpath"
+    else:
+        seq = "-" if cycle.k < 0 else str(cycle.k)
+        where = f"path {cycle.assembler.path_id or '-'} seq {seq}/{cycle.assembler.last_seq}"
+    text = f"{where}; {st.misses} misses, {st.fallbacks} fallbacks, {st.late} late ticks"
+    down = [n for n, up in loop.up.items() if not up and getattr(loop.links, n) is not None]
+    return f"{text}; link down: {', '.join(down)}" if down else text
 
 
 def _start_reason(name: str, cell: Cell, devices: DevicesConfig, table: SerialTableLink,

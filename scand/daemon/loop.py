@@ -66,6 +66,7 @@ __all__ = [
     "LoopOptions",
     "LoopStats",
     "RealClock",
+    "TickHeartbeat",
     "VirtualClock",
     "percentile",
 ]
@@ -251,6 +252,18 @@ class LinkEventQueue:
         return out
 
 
+class TickHeartbeat(Protocol):
+    """What the loop tells a service manager (:class:`scand.ops.sdnotify.Heartbeat`)."""
+
+    def tick(self, now: float, late_s: float) -> None:
+        """A tick that started at ``now`` (s, loop clock), ``late_s`` (s) late, is done."""
+        ...
+
+    def stopping(self) -> None:
+        """The loop was told to stop: the table is about to brake to rest."""
+        ...
+
+
 class BusLike(Protocol):
     """What the loop needs of :class:`~scand.daemon.bus.Bus`."""
 
@@ -325,12 +338,15 @@ class Loop:
     records and events out, ``links`` are the devices and ``link_events`` their event queue.
     ``clock`` (default :class:`RealClock`) gives time and waits. ``on_publish(kind, payload)``
     sees every record (``"state"``) and event (``"event"``) published, in order.
+    ``heartbeat`` (systemd's watchdog and status) is told of every tick that ran and of the
+    stop; it must cost nothing per tick beyond the notifications it throttles.
     """
 
     def __init__(self, cycle: Cycle, runner: PlannerRunner, bus: BusLike, links: Links, *,
                  link_events: LinkEventQueue | None = None, clock: LoopClock | None = None,
                  options: LoopOptions | None = None,
-                 on_publish: Callable[[str, dict[str, Any]], None] | None = None) -> None:
+                 on_publish: Callable[[str, dict[str, Any]], None] | None = None,
+                 heartbeat: TickHeartbeat | None = None) -> None:
         self.cycle = cycle
         self.runner = runner
         self.bus = bus
@@ -339,6 +355,7 @@ class Loop:
         self.clock: LoopClock = clock or RealClock()
         self.options = options or LoopOptions()
         self.on_publish = on_publish
+        self.heartbeat = heartbeat
         self.dt = cycle.cell.dt  # s, Δt
         self.stats = LoopStats(self.options.samples)
         self.up: dict[str, bool] = {name: getattr(links, name) is not None
@@ -377,6 +394,7 @@ class Loop:
     async def tick(self, due: float, stop: asyncio.Event | None = None) -> float | None:
         """Run the tick due at ``due`` (s); return the next one's deadline, None at the end."""
         start = self.clock.now()
+        late_s = start - due  # s, before any skip: the heartbeat's measure of health
         self.stats.ticks += 1
         due = self._account_lateness(start, due)
         for _ in range(_SETTLE_YIELDS):  # an answer already read finishes its task first
@@ -406,6 +424,8 @@ class Loop:
             self._final = True
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
+        if self.heartbeat is not None:
+            self.heartbeat.tick(start, late_s)
         return due + self.dt
 
     def _account_lateness(self, start: float, due: float) -> float:
@@ -758,6 +778,8 @@ class Loop:
     # ------------------------------------------------------------------ stopping
 
     def _begin_stop(self) -> None:
+        if self.heartbeat is not None:
+            self.heartbeat.stopping()  # STOPPING=1 before the table brakes
         self._stopping = True
         cut = self.cycle.abort("scand is stopping")
         if cut is not None:
