@@ -11,6 +11,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "scand.bench.ik",
     "scand.bench.maps",
     "scand.bench.plan",
+    "scand.bench.loop",
 )
 
 

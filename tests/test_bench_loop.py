@@ -1,0 +1,83 @@
+"""``scand bench loop``'s measuring function, briefly: the real daemon with the simulators and
+a Zenoh generator for 50 ticks at 50 Hz. Checks the figures' keys and that their values are
+sane (not how fast anything is: the timings are the benchmark's business)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import pytest
+
+from scand.bench import loop as bench_loop
+from scand.commands.bench import register
+from scand.config import load_config
+from scand.patterns import generate
+
+pytestmark = pytest.mark.usefixtures("no_leaked_tasks")
+
+TICKS = 50
+RATE_HZ = 50.0
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+async def test_measure_run_returns_the_figures() -> None:
+    config = bench_loop.bench_config(load_config(None), RATE_HZ, "ray_shooting")
+    # Eq. 12's pose turned 40° about the table axis: reachable at θ = 0, so the scan runs
+    # from its first tick (no initial move) and every tick has commands to spread.
+    poses = generate("hold", steps=TICKS + 30, yaw=40.0)
+    f = await bench_loop.measure_run(config, ticks=TICKS, poses=poses, timeout_s=30.0)
+
+    assert f["rate_hz"] == pytest.approx(RATE_HZ)
+    assert f["planner"]["name"] == "ray_shooting"
+    assert f["planner"]["lookahead"] == 70
+    assert f["planner"]["accelerations"] >= 15
+    assert f["budget_ms"] == pytest.approx(config.daemon.deadline_fraction * 1e3 / RATE_HZ)
+    assert f["complete"]
+    assert f["ticks"] == TICKS
+    assert 0 < f["steps"] <= TICKS
+    for key in ("misses", "busy_misses", "late", "skipped", "fallbacks", "cut_offs",
+                "cut_off_ticks", "pulses_lost"):
+        assert isinstance(f[key], int), key
+        assert f[key] >= 0, key
+    assert f["busy_misses"] <= f["misses"]
+    assert len(f["missed_ticks"]) <= f["misses"]
+
+    for key, n in (("jitter_ms", TICKS), ("work_ms", TICKS)):
+        s = f[key]
+        assert s["n"] == n, key
+        assert all(_finite(s[q]) for q in ("p50", "p99", "max")), key
+        assert s["p50"] <= s["p99"] <= s["max"], key
+    assert f["jitter_ms"]["p50"] >= -0.01  # a tick never starts before its deadline
+    spread = f["spread_ms"]
+    assert 0 < spread["n"] <= TICKS
+    assert 0.0 <= spread["p50"] <= spread["p99"] <= spread["max"] < 1e3
+    assert f["planner_step_ms"]["n"] > 0
+
+    cpu = f["cpu"]
+    assert 0.9 * TICKS / RATE_HZ <= cpu["wall_s"] < 30.0  # ticks on deadlines: never sooner
+    assert 0.0 < cpu["percent"] < 100.0 * 64
+    assert cpu["user_s"] >= 0.0
+    assert cpu["sys_s"] >= 0.0
+
+    z = f["zenoh_ms"]
+    assert set(z) == {"received", "queued", "accepted", "wait_for_tick"}
+    n = z["accepted"]["n"]
+    assert n > 0
+    assert all(z[k]["n"] == n for k in z)
+    # Each location is received, then queued on the loop, then accepted at a tick.
+    assert 0.0 <= z["received"]["p50"] <= z["queued"]["p50"] <= z["accepted"]["p50"]
+    assert z["accepted"]["max"] < 1e3  # within a second, however loaded the machine
+
+
+def test_bench_loop_is_registered() -> None:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["bench", "loop", "--ticks", "2000", "--cpu-seconds", "5"])
+    assert args.func is bench_loop.run
+    assert (args.ticks, args.cpu_seconds, args.rate, args.cpu_rate) == (2000, 5.0, 100.0, 10.0)
+    assert args.planner == "ray_shooting"
+    assert not args.no_pin
