@@ -401,7 +401,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
     ``RuntimeError`` when the path never started (a timeout)."""
     from scand.cell import Cell
     from scand.daemon.daemon import run_daemon
-    from scand.daemon.demo import client_zenoh_config, start_pose
+    from scand.daemon.demo import client_zenoh_config, drive, start_pose
     from scand.daemon.loop import LoopOptions
     from scand.patterns import builtin_paths, to_locations
     from scand.planning import registry
@@ -461,41 +461,13 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
                 window.close(running)
                 stop.set()
 
-    async def feed() -> None:
-        await ready.wait()
-        await generator.open()
-        await generator.wait_matching()
-        await generator.run()
-
-    async def watchdog() -> None:
-        await asyncio.sleep(timeout_s)
-        box["timed_out"] = True
-        stop.set()
-
-    daemon = asyncio.create_task(run_daemon(
-        config, sim=True, stop_event=stop, planner=planner,
-        robot_q0_rad=start_pose(cell, poses),
-        loop_options=LoopOptions(samples=ticks + _RING_MARGIN),
-        on_publish=on_publish, on_ready=on_ready), name="scand-bench-daemon")
-    helpers = [asyncio.create_task(feed(), name="scand-bench-generator"),
-               asyncio.create_task(watchdog(), name="scand-bench-watchdog")]
-    try:
-        done, _ = await asyncio.wait([daemon, helpers[0]], return_when=asyncio.FIRST_COMPLETED)
-        if helpers[0] in done and helpers[0].exception() is not None:
-            stop.set()  # the generator failed: stop the daemon, raise below
-        summary = await daemon
-    finally:
-        stop.set()
-        for task in helpers:
-            task.cancel()
-        await asyncio.gather(*helpers, return_exceptions=True)
-        if not daemon.done():
-            daemon.cancel()
-            await asyncio.gather(daemon, return_exceptions=True)
-        await generator.close()
-    feed_task = helpers[0]
-    if feed_task.done() and not feed_task.cancelled() and feed_task.exception() is not None:
-        raise feed_task.exception()  # type: ignore[misc]
+    summary, timed_out = await drive(
+        run_daemon(config, sim=True, stop_event=stop, planner=planner,
+                   robot_q0_rad=start_pose(cell, poses),
+                   loop_options=LoopOptions(samples=ticks + _RING_MARGIN),
+                   on_publish=on_publish, on_ready=on_ready),
+        generator, ready, stop, timeout_s, name="scand-bench")
+    box["timed_out"] = timed_out
     start, end = window.start, window.end
     if start is None or end is None:
         raise RuntimeError(f"the scan never ran a whole window (timed out: {box['timed_out']}; "

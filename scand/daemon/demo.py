@@ -280,6 +280,50 @@ class _Progress:
             self.out.flush()
 
 
+async def drive(daemon_run: Any, generator: ScanGenerator, ready: asyncio.Event,
+                stop: asyncio.Event, timeout_s: float, *, name: str) -> tuple[DaemonSummary, bool]:
+    """Run the daemon coroutine ``daemon_run`` with ``generator`` publishing its path once
+    ``ready`` is set, and a watchdog that sets ``stop`` after ``timeout_s`` (s).
+
+    Returns ``(summary, timed_out)``. Every task is cancelled and the generator closed on the
+    way out; a failure of the generator stops the daemon and is raised.
+    """
+    timed_out = False
+
+    async def feed() -> None:
+        await ready.wait()
+        await generator.open()
+        await generator.wait_matching()
+        await generator.run()
+
+    async def watchdog() -> None:
+        nonlocal timed_out
+        await asyncio.sleep(timeout_s)
+        timed_out = True
+        stop.set()
+
+    daemon = asyncio.create_task(daemon_run, name=f"{name}-daemon")
+    feeder = asyncio.create_task(feed(), name=f"{name}-generator")
+    helpers = [feeder, asyncio.create_task(watchdog(), name=f"{name}-watchdog")]
+    try:
+        done, _ = await asyncio.wait([daemon, feeder], return_when=asyncio.FIRST_EXCEPTION)
+        if feeder in done and feeder.exception() is not None:
+            stop.set()  # the generator failed: stop the daemon, raise below
+        summary = await daemon
+    finally:
+        stop.set()
+        for task in helpers:
+            task.cancel()
+        await asyncio.gather(*helpers, return_exceptions=True)
+        if not daemon.done():
+            daemon.cancel()
+            await asyncio.gather(daemon, return_exceptions=True)
+        await generator.close()
+    if feeder.done() and not feeder.cancelled() and feeder.exception() is not None:
+        raise feeder.exception()  # type: ignore[misc]
+    return summary, timed_out
+
+
 async def run_demo(config: Config, *, pattern: str = DEFAULT_PATTERN, steps: int = DEFAULT_STEPS,
                    picture: str | os.PathLike[str] | None = DEFAULT_PICTURE,
                    out: TextIO | None = None, planner: Planner | None = None,
@@ -310,7 +354,6 @@ async def run_demo(config: Config, *, pattern: str = DEFAULT_PATTERN, steps: int
     progress = _Progress(out)
     stop = stop if stop is not None else asyncio.Event()
     ready = asyncio.Event()
-    state: dict[str, Any] = {"timed_out": False}
 
     def on_publish(kind: str, payload: dict[str, Any]) -> None:
         trace.add(kind, payload)
@@ -322,51 +365,25 @@ async def run_demo(config: Config, *, pattern: str = DEFAULT_PATTERN, steps: int
     def on_ready(_running: Running) -> None:
         ready.set()
 
-    async def feed() -> None:
-        await ready.wait()
-        await generator.open()
-        await generator.wait_matching()
-        await generator.run()
-
-    async def watchdog() -> None:
-        await asyncio.sleep(timeout_s)
-        state["timed_out"] = True
-        stop.set()
-
-    daemon = asyncio.create_task(run_daemon(
-        config, sim=True, stop_event=stop, planner=planner,
-        robot_q0_rad=start_pose(cell, poses), on_publish=on_publish, on_ready=on_ready),
-        name="scand-daemon")
-    helpers = [asyncio.create_task(feed(), name="scand-demo-generator"),
-               asyncio.create_task(watchdog(), name="scand-demo-watchdog")]
+    daemon_run = run_daemon(config, sim=True, stop_event=stop, planner=planner,
+                            robot_q0_rad=start_pose(cell, poses), on_publish=on_publish,
+                            on_ready=on_ready)
     try:
-        done, _ = await asyncio.wait([daemon, helpers[0]], return_when=asyncio.FIRST_EXCEPTION)
-        if helpers[0] in done and helpers[0].exception() is not None:
-            stop.set()  # the generator failed: stop the daemon, report below
-        summary = await daemon
+        summary, timed_out = await drive(daemon_run, generator, ready, stop, timeout_s,
+                                         name="scand-demo")
     finally:
-        stop.set()
-        for task in helpers:
-            task.cancel()
-        await asyncio.gather(*helpers, return_exceptions=True)
-        if not daemon.done():
-            daemon.cancel()
-            await asyncio.gather(daemon, return_exceptions=True)
-        await generator.close()
         progress.end()
-    if helpers[0].done() and not helpers[0].cancelled() and helpers[0].exception():
-        raise helpers[0].exception()  # type: ignore[misc]
 
     n = len(locations)
     completed = (summary.path_done and summary.measured + summary.not_measured == n
-                 and not state["timed_out"])
+                 and not timed_out)
     written = None
     if picture is not None and trace.arrivals():
         maps = MapCache(cell, poses)
         values, valid = maps.grayscale(), maps.binary()
         written = _write_picture(picture, cell, values, valid, trace, pattern, summary.planner)
     result = DemoResult(summary, trace, n, generator.published, completed, written,
-                        state["timed_out"])
+                        timed_out)
     _print_summary(out, result, cell)
     return result
 
