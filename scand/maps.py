@@ -37,6 +37,7 @@ from scand.obstacles import Bodies
 from scand.singularity import elbow_phi
 
 __all__ = [
+    "ColumnBlock",
     "MapCache",
     "MapValues",
     "PointValue",
@@ -412,6 +413,16 @@ def evaluate_pairs(cell: Cell, theta: ArrayLike, M: ArrayLike) -> MapValues:
 # --------------------------------------------------------------------------- the cache
 
 
+class ColumnBlock(NamedTuple):
+    """Computed columns ``j0 ..`` of a map (copies): f ``(n_angles, k)``, valid (bool) and,
+    when the map stores them, q ``(n_angles, k, 6)`` float32 rad."""
+
+    j0: int
+    f: FloatArray
+    valid: BoolArray
+    q: NDArray[np.float32] | None
+
+
 class ReleasedColumnError(IndexError):
     """A column (location) that :meth:`MapCache.release_before` has dropped was asked for."""
 
@@ -465,9 +476,14 @@ class MapCache:
         if old is not None:
             k = live.stop - live.start
             M[:k], T_L[:k], done[:k] = self._M[live], self._T_L[live], self._done[live]
-            f[:, :k], valid[:, :k] = self._f[:, live], self._valid[:, live]
+            # values only up to the last computed column: the rest is never read before
+            # it is computed, and a long path known far ahead would make this copy long
+            computed = np.flatnonzero(done[:k])
+            c = int(computed[-1]) + 1 if computed.size else 0
+            values = slice(live.start, live.start + c)
+            f[:, :c], valid[:, :c] = self._f[:, values], self._valid[:, values]
             if q is not None:
-                q[:, :k] = self._q[:, live]
+                q[:, :c] = self._q[:, values]
         self._M, self._T_L, self._f, self._valid, self._done, self._q = M, T_L, f, valid, done, q
         self._base = self._first
 
@@ -542,6 +558,52 @@ class MapCache:
             self._q[:, where] = values.q.reshape((*shape, 6))
         self._done[where] = True
         self.cells_computed += values.f.size
+
+    # ------------------------------------------------------------------ computing ahead
+
+    def first_missing(self, j0: int, j1: int) -> int:
+        """The first column in ``[j0, j1)`` not computed yet (``j1`` when all are)."""
+        s = self._slots(max(int(j0), self._first), max(int(j1), self._first))
+        missing = np.flatnonzero(~self._done[s])
+        return int(missing[0]) + s.start + self._base if missing.size else int(j1)
+
+    def prefetch(self, j0: int, j1: int) -> int:
+        """Compute the columns ``j0 .. j1-1`` not computed yet (one batched pass), so later
+        queries find them ready; the number computed."""
+        s = self._slots(j0, j1)
+        before = self.cells_computed
+        self._ensure(s)
+        return (self.cells_computed - before) // self.n_angles
+
+    def computed_block(self, j0: int, j1: int) -> ColumnBlock:
+        """Copies of the computed columns ``j0 .. j1-1`` (all must be computed), for
+        :meth:`adopt` into another map of the same cell and locations."""
+        s = self._slots(j0, j1)
+        if not self._done[s].all():
+            raise ValueError(f"columns [{j0}, {j1}) are not all computed")
+        return ColumnBlock(int(j0), self._f[:, s].copy(), self._valid[:, s].copy(),
+                           None if self._q is None else self._q[:, s].copy())
+
+    def adopt(self, block: ColumnBlock) -> int:
+        """Take columns computed by another map of the same cell and locations (a
+        :meth:`computed_block`) instead of computing them: those not computed here yet and
+        not released; the number taken."""
+        j0 = max(block.j0, self._first)
+        j1 = min(block.j0 + block.f.shape[1], self._n)
+        if j1 <= j0 or (self._q is not None and block.q is None):  # no q there: compute here
+            return 0
+        s = self._slots(j0, j1)
+        take = np.flatnonzero(~self._done[s])
+        if take.size == 0:
+            return 0
+        src = take + (s.start + self._base - block.j0)
+        dst = take + s.start
+        self._f[:, dst] = block.f[:, src]
+        self._valid[:, dst] = block.valid[:, src]
+        if self._q is not None and block.q is not None:
+            self._q[:, dst] = block.q[:, src]
+        self._done[dst] = True
+        return int(take.size)
 
     @staticmethod
     def _view(a: NDArray) -> NDArray:

@@ -209,8 +209,8 @@ class SteppedClock(VirtualClock):
         self.gate: Gate | None = None
         self.runner: PlannerRunner | None = None
 
-    async def wait_until(self, t: float) -> None:
-        await super().wait_until(t)
+    async def wait_until(self, t: float, poll: Callable[[], None] | None = None) -> None:
+        await super().wait_until(t, poll)
         if self.release_at is not None and self.t >= self.release_at - 1e-9:
             assert self.gate is not None
             assert self.runner is not None

@@ -21,11 +21,12 @@ share is ``time.process_time()`` (and ``getrusage``) over wall time across the w
 Zenoh latency: the generator stamps each put (``time.monotonic``, the bus's clock); the
 daemon's side is observed through :func:`run_daemon`'s ``on_ready`` hook, with the running
 parts left as they are but for three thin wrappers on instance attributes: the bus's
-``_deliver`` (the sample lands in the loop's queue: the next tick's ``drain`` takes it), the
-bus's ``drain`` (which also gives each sample's ``Received.t_received``, the Zenoh thread's
-stamp) and the cycle's ``begin`` (the location is accepted into the path and its map: the planner's
-next step sees it). The loop drains once a tick, so put → accepted
-includes the wait for the next tick (up to Δt); put → queued is the latency itself.
+``_admit`` (the sample is in the bus's inbox, on Zenoh's thread), the bus's ``drain`` (which
+also gives each sample's ``Received.t_received``, the Zenoh thread's stamp) and the cycle's
+``_feed`` (the location is accepted into the path and its map: the planner's next step sees
+it). The loop takes samples as they arrive (the bus's listener, and the clock's poll while it
+holds the thread before a deadline), so put → accepted is the issue's "in the planner's
+window"; "queued → accepted" is the loop's own share of it.
 
 Everything runs in one process, pinned to one core (``pin_to_one_core``; ``--no-pin`` to
 compare): the simulators, the generator, both Zenoh sessions and the planner's thread share
@@ -334,25 +335,26 @@ def generator_child() -> None:
 
 
 def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
-    """Wrap the bus's ``_deliver`` and ``drain`` and the cycle's ``begin`` (instance
+    """Wrap the bus's ``_admit`` and ``drain`` and the cycle's ``_feed`` (instance
     attributes, the classes untouched) to stamp, per location seq: ``received`` (Zenoh's
-    thread, ``Received.t_received``), ``queued`` (in the loop's queue), ``accepted`` (in the
-    cycle's path after ``begin``)."""
+    thread, ``Received.t_received``), ``queued`` (admitted into the bus's inbox, Zenoh's
+    thread), ``accepted`` (fed into the cycle's path and map: the planner's next step sees
+    it)."""
     from scand.toolpath import Location
 
     stamps: dict[str, dict[int, float]] = {"received": {}, "queued": {}, "accepted": {}}
     bus, cycle = running.bus, running.cycle
-    deliver, drain, begin = bus._deliver, bus.drain, cycle.begin
+    admit, drain, feed = bus._admit, bus.drain, cycle._feed
     queued, received, accepted = stamps["queued"], stamps["received"], stamps["accepted"]
 
     def seqs(items: Sequence[Any]) -> list[int]:
         return [item.seq for item in items if isinstance(item, Location)]
 
-    def stamped_deliver(r: Any) -> None:
+    def stamped_admit(r: Any) -> None:
+        admit(r)
         now = time.monotonic()
         for seq in seqs(r.items):
             queued.setdefault(seq, now)
-        deliver(r)
 
     def stamped_drain() -> list[Any]:
         out = drain()
@@ -361,17 +363,16 @@ def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
                 received.setdefault(seq, r.t_received)
         return out
 
-    def stamped_begin(arrivals: Any = ()) -> Any:
-        arrivals = list(arrivals)
-        ctx = begin(arrivals)
+    def stamped_feed(items: Any) -> None:
+        items = list(items)
+        feed(items)
         now = time.monotonic()
-        for seq in seqs(arrivals):
+        for seq in seqs(items):
             accepted.setdefault(seq, now)
-        return ctx
 
-    bus._deliver = stamped_deliver
+    bus._admit = stamped_admit
     bus.drain = stamped_drain
-    cycle.begin = stamped_begin
+    cycle._feed = stamped_feed
     return stamps
 
 
@@ -578,12 +579,12 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     for part in parts:
         z, phz = part["zenoh_ms"], f"{part['rate_hz']:g} Hz"
         for key, label in (("received", "Zenoh put → daemon's subscriber callback"),
-                           ("queued", "Zenoh put → in the loop's queue (the next drain's)"),
+                           ("queued", "Zenoh put → in the bus's inbox"),
                            ("accepted", "Zenoh put → accepted into the cycle's path"),
-                           ("wait_for_tick", "  of which: queued → the next tick's drain")):
+                           ("wait_for_tick", "  of which: inbox → accepted by the loop")):
             v = z[key]
             target, verdict = "", ""
-            if key in ("queued", "accepted"):
+            if key == "accepted":
                 target = "p50 < 1, p99 < 3 ms"
                 verdict = _verdict(v["p50"] is not None and v["p50"] < t["zenoh_p50_ms"]
                                    and v["p99"] < t["zenoh_p99_ms"])

@@ -15,10 +15,13 @@ key                       entity             payload
 Threads. Zenoh calls the subscriber and the queryable on its own threads (zenoh-python runs
 one Python thread per callback object). The toolpath callback reads the payload, stamps the
 receive time, decodes it with :func:`scand.toolpath.decode_payload` right there (cheap, and
-it keeps the loop free), and hands the result to the loop with exactly one
-``loop.call_soon_threadsafe`` per sample. The loop takes results with :meth:`Bus.get` or
-:meth:`Bus.drain`. A plan query is handed to one worker thread (``scand-plan``) that decodes
-it, calls the plan handler (planning may take a second) and replies: neither Zenoh's thread
+it keeps the loop free), and admits the result: appended, under the bus's lock, to the inbox
+the loop reads, with exactly one ``loop.call_soon_threadsafe`` per sample to wake the loop
+(:meth:`Bus.get` waiters and the listener set by :meth:`Bus.set_listener`). The loop takes
+results with :meth:`Bus.get` or :meth:`Bus.drain`; :meth:`Bus.drain` sees a sample the moment
+it is admitted, so a loop that holds its thread before a deadline can still poll it.
+A plan query is handed to one worker thread (``scand-plan``) that decodes it,
+calls the plan handler (planning may take a second) and replies: neither Zenoh's thread
 nor the loop ever waits on a planner. :meth:`Bus.publish_state` and
 :meth:`Bus.publish_event` are called on the loop; a Zenoh put with congestion control DROP
 never waits on the network (a few µs).
@@ -248,8 +251,11 @@ class Bus:
 
         # The loop's side.
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._queue: collections.deque[Received] = collections.deque()
         self._ready: asyncio.Event | None = None
+        self._listener: Callable[[], None] | None = None
+
+        # The inbox: appended by Zenoh's thread and taken by the loop, both under _lock.
+        self._queue: collections.deque[Received] = collections.deque()
 
         # Zenoh entities (set by _open_sync on the io thread, cleared by _close_sync).
         self._io: ThreadPoolExecutor | None = None
@@ -409,10 +415,11 @@ class Bus:
             depth = self._depth
             if depth + weight <= self._queue_size:
                 assert self._loop is not None
-                try:  # inside the lock: the loop gets samples in admission order
-                    self._loop.call_soon_threadsafe(self._deliver, received)
+                try:  # a wake-up for the loop; the sample itself is in the inbox
+                    self._loop.call_soon_threadsafe(self._wake)
                 except RuntimeError:  # the loop is closed: close() was not awaited
                     return
+                self._queue.append(received)  # inside the lock: in admission order
                 self._depth = depth + weight
                 stats["max_depth"] = max(stats["max_depth"], self._depth)
                 stats["accepted"] += n_loc
@@ -460,15 +467,17 @@ class Bus:
 
     # ------------------------------------------------------------------ toolpath (loop side)
 
-    def _deliver(self, received: Received) -> None:
-        """The loop: the one landing point of samples from Zenoh's thread."""
-        self._queue.append(received)
+    def set_listener(self, listener: Callable[[], None] | None) -> None:
+        """Call ``listener()`` on the loop soon after each sample is admitted (it may
+        :meth:`drain` at once); None removes it. One listener; the loop's thread only."""
+        self._listener = listener
+
+    def _wake(self) -> None:
+        """The loop: a sample was admitted (it is in the inbox already)."""
         if self._ready is not None:
             self._ready.set()
-
-    def _taken(self, weight: int) -> None:
-        with self._lock:
-            self._depth -= weight
+        if self._listener is not None:
+            self._listener()
 
     async def get(self, timeout: float | None = None) -> Received | None:
         """The next sample (arrival order), waiting at most ``timeout`` s (``None``: no
@@ -488,17 +497,20 @@ class Bus:
                 await asyncio.wait_for(self._ready.wait(), remaining)
             except TimeoutError:
                 return None
-        received = self._queue.popleft()
-        self._taken(max(1, len(received.items)))
+        with self._lock:
+            received = self._queue.popleft()
+            self._depth -= max(1, len(received.items))
         return received
 
     def drain(self) -> list[Received]:
-        """Every sample queued now, in arrival order (``[]`` when none); never waits."""
+        """Every sample admitted by now, in arrival order (``[]`` when none); never waits.
+        The loop's thread only (any time: it needs no turn of the event loop)."""
         if not self._queue:
             return []
-        out = list(self._queue)
-        self._queue.clear()
-        self._taken(sum(max(1, len(r.items)) for r in out))
+        with self._lock:
+            out = list(self._queue)
+            self._queue.clear()
+            self._depth -= sum(max(1, len(r.items)) for r in out)
         return out
 
     def stats(self) -> BusStats:

@@ -5,7 +5,9 @@
 measured, the table's commanded state and the arm's last command. A tick is
 
 1. :meth:`Cycle.begin` — take the samples that arrived, and say whether the planner must be
-   asked (it returns the :class:`StepContext` to ask with, or None);
+   asked (it returns the :class:`StepContext` to ask with, or None). Samples may also be
+   taken between ticks, as they arrive, with :meth:`Cycle.accept` (the loop does, so a
+   location is in the path and its map at once); its events come with the next tick's;
 2. the caller asks the planner within its deadline (the loop does it in a worker thread);
 3. :meth:`Cycle.finish` — check the answer (an invalid one, a miss or an exception means
    ``rotate_oor`` for this tick), pass it through the safety governor and return the
@@ -121,7 +123,7 @@ class Cycle:
         self.measured = 0
         self.not_measured = 0
         self._ctx: StepContext | None = None
-        self._events: list[dict[str, Any]] = []
+        self._events: list[dict[str, Any]] = []  # of the tick being run, and accepted since
         self._reset_planner: Callable[[TableState], None] | None = None
 
     # ------------------------------------------------------------------ arrivals
@@ -133,9 +135,10 @@ class Cycle:
     def _start_path(self) -> None:
         if self.maps is not None and not self.path_done:
             self._events.append(_event(PATH_CUT, f"path cut at step {self.k}", self.k))
-        self.maps = MapCache(self.cell)
+        self.maps = MapCache(self.cell, store_q=False)  # the arm's targets are exact IK
         self.k = -1
         self.move = None
+        self._ctx = None  # a step asked about on the previous path is not this path's
         self.path_done = False
         self.stalled_for = 0
         if self._reset_planner is not None:
@@ -171,9 +174,15 @@ class Cycle:
 
     # ------------------------------------------------------------------ the tick
 
+    def accept(self, arrivals: Iterable[Location | Rejection]) -> None:
+        """Take samples now, between ticks or while the planner is being asked: they join the
+        path and its map at once; their events (path start, gaps, rejections …) come out
+        with the next :meth:`finish`. A path that starts here drops the step being asked
+        about (its answer is ignored)."""
+        self._feed(arrivals)
+
     def begin(self, arrivals: Iterable[Location | Rejection] = ()) -> StepContext | None:
         """Take the arrived samples; the context to ask the planner with, or None."""
-        self._events = []
         self._ctx = None
         self._feed(arrivals)
         maps = self.maps
@@ -212,7 +221,8 @@ class Cycle:
         else:
             out = self._idle()
         record = self._record(out, fallback, missed)
-        return TickOutput(out, record, self._events)
+        events, self._events = self._events, []
+        return TickOutput(out, record, events)
 
     def abort(self, reason: str) -> dict[str, Any] | None:
         """End the current path now, as cut (a device link failed, the daemon stops): from

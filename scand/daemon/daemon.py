@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import inspect
 import math
 import sys
@@ -218,6 +219,7 @@ async def run_daemon(
     on_publish: Callable[[str, dict[str, Any]], None] | None = None,
     on_ready: Callable[[Running], None] | None = None,
     notifier: Notifier | None = None,
+    planner_deadline: bool = True,
 ) -> DaemonSummary:
     """Run the daemon of ``config`` until ``stop_event`` is set (see the module docstring).
 
@@ -229,6 +231,8 @@ async def run_daemon(
     sees every record and event the loop publishes; ``on_ready(running)`` is called once
     everything is up, just before the first tick. ``notifier``: where the systemd
     notifications go (default ``Notifier.from_env()``: a no-op outside systemd).
+    ``planner_deadline``: False waits for every planner answer (no misses: a replay on a
+    virtual clock, which must give the same commands on every run).
 
     Raises :class:`~scand.planning.interface.PlannerError` (unknown or broken planner),
     :class:`~scand.config.ConfigError` or :class:`~scand.daemon.bus.BusError` (Zenoh does not
@@ -277,7 +281,8 @@ async def run_daemon(
         cycle = Cycle(cell, name, stall_ticks=stall_ticks, initial=TableState(theta0, 0.0))
         if (actual := robot.actual_q()) is not None:
             cycle.q_cmd = np.array(actual.q_rad, dtype=float)
-        runner = PlannerRunner(planner, config.daemon.deadline_fraction * cell.dt,
+        budget_s = config.daemon.deadline_fraction * cell.dt if planner_deadline else None
+        runner = PlannerRunner(planner, budget_s,
                                cutoff_after=cutoff_after, name=name)
         stack.callback(runner.close)
         cycle.bind_planner(cast(Planner, runner))  # resets go through the worker thread
@@ -300,6 +305,8 @@ async def run_daemon(
                              table_sim, probe_sim))
         if heartbeat is not None:
             heartbeat.ready(f"running: planner {name}, Δt {cell.dt * 1e3:g} ms")
+        _freeze_heap()
+        stack.callback(gc.unfreeze)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             stats = await loop.run(stop_event)
@@ -321,6 +328,14 @@ async def run_daemon(
         )
         log.info("scand stopped", ticks=stats.ticks, cpu_percent=round(summary.cpu_percent, 1))
     return summary
+
+
+def _freeze_heap() -> None:
+    """Collect once, then move every object alive now (modules, the config, the links, the
+    planner's tables) out of the cyclic collector's reach (``gc.freeze``): a full collection
+    while the loop runs then walks only what was made since, a few ms instead of tens."""
+    gc.collect()
+    gc.freeze()
 
 
 def _service_status(loop: Loop) -> str:

@@ -20,9 +20,13 @@ The caller (:class:`~scand.daemon.cycle.Cycle`) turns every answer that is not a
 Maps. The loop's :class:`~scand.maps.MapCache` is extended, read and released by the loop
 thread; a planner that overruns its deadline would go on reading it in the worker thread at
 the same time. So the planner is given its own mirror of the path's map: the loop thread hands
-the new locations' poses over (a copy, through a lock-protected list) and the worker thread
-extends and releases the mirror before each step. The mirror holds the same values (the same
-cell, the same poses), and no map object is ever touched by two threads. A context whose maps
+the new locations' poses over (a copy, through a lock-protected list), with copies of the
+columns the loop has computed since (the loop computes the coming columns ahead, between
+ticks, so a planner's step finds them ready instead of computing them inside its budget), and
+the worker thread extends the mirror, adopts those columns and releases old ones before each
+step. The mirror holds the same values (the same cell, the same poses: a column the loop has
+not computed yet is computed by the mirror when the planner reads it), and no map object is
+ever touched by two threads. A context whose maps
 is not a MapCache (a hand-made map in a test) is passed through as is.
 
 ``planner.reset`` also runs in the worker thread, in order with the steps.
@@ -47,7 +51,7 @@ import numpy as np
 import structlog
 from numpy.typing import NDArray
 
-from scand.maps import MapCache
+from scand.maps import ColumnBlock, MapCache
 from scand.planning.interface import Planner, StepContext, StepResult, TableState
 
 __all__ = ["DEFAULT_CUTOFF_AFTER", "Answer", "PlannerRunner"]
@@ -61,6 +65,9 @@ DEFAULT_CUTOFF_AFTER = 20
 KEEP_BEHIND = 8
 
 _COMPUTE_SAMPLES = 10_000  # planner compute times kept (a ring)
+
+POLL_S = 1e-3
+"""s, longest wait for the planner's answer between two calls of the caller's ``poll``."""
 
 
 class Answer(NamedTuple):
@@ -122,27 +129,50 @@ class _Mirror:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._inbox: list[tuple[int, FloatArray]] = []  # (path generation, poses (k, 4, 4))
+        # (path generation, poses (k, 4, 4) or None, computed columns or None)
+        self._inbox: list[tuple[int, FloatArray | None, ColumnBlock | None]] = []
         self.gen = -1  # worker side: generation of ``maps``
         self.maps: MapCache | None = None  # worker side
 
-    def hand_over(self, gen: int, poses: FloatArray) -> None:
-        """Loop thread: queue poses (a copy) for the mirror of path generation ``gen``."""
+    def hand_over(self, gen: int, poses: FloatArray | None,
+                  block: ColumnBlock | None = None) -> None:
+        """Loop thread: queue poses (a copy) and computed columns (copies) for the mirror of
+        path generation ``gen``."""
         with self._lock:
-            self._inbox.append((gen, poses))
+            self._inbox.append((gen, poses, block))
 
     def update(self, gen: int, cell: Any) -> MapCache:
-        """Worker thread: take the handed-over poses; the mirror of generation ``gen``."""
+        """Worker thread: take the handed-over poses and columns; the mirror of ``gen``."""
         with self._lock:
             inbox, self._inbox = self._inbox, []
-        for g, poses in inbox:
+        for g, poses, block in inbox:
             if g > self.gen:
-                self.gen, self.maps = g, MapCache(cell)
-            if g == self.gen and self.maps is not None:
+                self.gen, self.maps = g, MapCache(cell, store_q=False)
+            if g != self.gen or self.maps is None:
+                continue
+            if poses is not None:
                 self.maps.extend(poses)
+            if block is not None:
+                self.maps.adopt(block)
         if self.maps is None or self.gen != gen:  # nothing handed over for it (cannot happen)
-            self.gen, self.maps = gen, MapCache(cell)
+            self.gen, self.maps = gen, MapCache(cell, store_q=False)
         return self.maps
+
+
+def _wait(fut: concurrent.futures.Future[Any], timeout_s: float,
+          poll: Callable[[], None] | None) -> bool:
+    """Block until ``fut`` is done or ``timeout_s`` passed, calling ``poll()`` every
+    ``POLL_S``; True when it is done."""
+    deadline = time.perf_counter() + timeout_s
+    while True:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0.0:
+            return fut.done()
+        done, _ = concurrent.futures.wait([fut], min(remaining, POLL_S) if poll else remaining)
+        if done:
+            return True
+        if poll is not None:
+            poll()
 
 
 def _retrieve(fut: asyncio.Future[Any]) -> None:
@@ -160,15 +190,17 @@ class PlannerRunner:
     docstring). Call :meth:`close` when done.
     """
 
-    def __init__(self, planner: Planner, budget_s: float, *,
+    def __init__(self, planner: Planner, budget_s: float | None, *,
                  cutoff_after: int = DEFAULT_CUTOFF_AFTER, name: str | None = None,
                  isolate_maps: bool = True) -> None:
-        if not (math.isfinite(budget_s) and budget_s > 0.0):
+        if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0.0):
             raise ValueError(f"budget_s must be a finite number > 0 s, got {budget_s!r}")
         if cutoff_after < 0:
             raise ValueError(f"cutoff_after must be ≥ 0, got {cutoff_after}")
         self.planner = planner
-        self.budget_s = float(budget_s)  # s, the time one step may take
+        # s, the time one step may take; None: no deadline, every answer is waited for (a
+        # replay on a virtual clock, where the same inputs must give the same commands)
+        self.budget_s = None if budget_s is None else float(budget_s)
         self.cutoff_after = cutoff_after
         self.name = name or str(getattr(planner, "name", type(planner).__name__))
         self.isolate_maps = isolate_maps
@@ -191,6 +223,7 @@ class PlannerRunner:
         self._gen = 0  # path generation (+1 at every reset)
         self._source: object = None  # the loop's maps the mirror follows
         self._handed = 0  # locations of ``_source`` handed over to the mirror
+        self._cols_handed = 0  # computed columns of ``_source`` handed over before this one
         self._closed = False
         self._log = structlog.get_logger("scand.daemon.deadline").bind(planner=self.name)
 
@@ -247,8 +280,16 @@ class PlannerRunner:
         except Exception:  # a plugin's bug: its steps will tell
             self._log.exception("planner reset failed")
 
-    async def ask(self, ctx: StepContext) -> Answer:
-        """The planner's answer for ``ctx`` within the budget (see the module docstring)."""
+    async def ask(self, ctx: StepContext, poll: Callable[[], None] | None = None) -> Answer:
+        """The planner's answer for ``ctx`` within the budget (see the module docstring).
+
+        The calling thread waits for the answer *blocking* (the event loop does not run
+        meanwhile, for at most the budget): the planner's thread then has the interpreter
+        to itself instead of sharing it, slice by slice, with whatever the event loop would
+        run, so its step takes its own time and no more. ``poll()`` is called every
+        ``POLL_S`` meanwhile (the loop takes arriving samples). The method is a coroutine so
+        that the caller's code reads as the wait it is.
+        """
         if self._closed:
             raise RuntimeError("PlannerRunner is closed")
         if self.cut_off:
@@ -261,18 +302,18 @@ class PlannerRunner:
         fut = self._worker.submit(self._step_job, job_ctx, gen)
         self._last = self._last_step = fut
         self.asked += 1
-        try:
-            result = await asyncio.wait_for(asyncio.wrap_future(fut), self.budget_s)
-        except TimeoutError:
+        if self.budget_s is None:
+            concurrent.futures.wait([fut])
+        elif not _wait(fut, self.budget_s, poll):
             fut.add_done_callback(self._late)
             return self._missed(ctx, f"no answer within {self.budget_s * 1e3:.1f} ms")
-        except Exception as exc:
+        if (exc := fut.exception()) is not None:
             self.errors += 1
             self.consecutive_misses = 0
             return Answer(None, False, f"raised {type(exc).__name__}: {exc}")
         self.answered += 1
         self.consecutive_misses = 0
-        return Answer(result, False, None)
+        return Answer(fut.result(), False, None)
 
     def _missed(self, ctx: StepContext, why: str) -> Answer:
         self.misses += 1
@@ -297,23 +338,32 @@ class PlannerRunner:
 
     def _prepare(self, ctx: StepContext) -> tuple[StepContext, int]:
         """Loop thread: the context the planner gets and the path generation it belongs to."""
-        ctx = dataclasses.replace(ctx, deadline_s=self.budget_s)
+        ctx = dataclasses.replace(ctx, deadline_s=self.budget_s if self.budget_s is not None
+                                  else math.inf)
         maps = ctx.maps
         if not (self.isolate_maps and isinstance(maps, MapCache)):
             return ctx, -1
         if maps is not self._source:  # a path the mirror has not followed yet
             self._source = maps
             self._handed = 0
+            self._cols_handed = 0
             self._gen += 1
         n = len(maps)
+        poses = None
         if n > self._handed:
             first = max(self._handed, maps.first_retained)
             poses = np.stack([maps.location(j) for j in range(first, n)])
             if first > self._handed:  # released before it was handed over: hold the first
                 poses = np.concatenate([np.repeat(poses[:1], first - self._handed, axis=0),
                                         poses])
-            self._mirror.hand_over(self._gen, poses)
             self._handed = n
+        # the loop's computed columns from the last handed one on, as far as they run on
+        j0 = max(self._cols_handed, maps.first_retained)
+        j1 = maps.first_missing(j0, n) if j0 < n else j0
+        block = maps.computed_block(j0, j1) if j1 > j0 else None
+        self._cols_handed = max(self._cols_handed, j1)
+        if poses is not None or block is not None:
+            self._mirror.hand_over(self._gen, poses, block)
         return ctx, self._gen
 
     def _step_job(self, ctx: StepContext, gen: int) -> StepResult:

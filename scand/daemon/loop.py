@@ -27,7 +27,17 @@ One tick, at its deadline:
    reconnects by itself, the serial links are reopened with back-off);
 4. ``bus.drain()`` → :meth:`Cycle.begin` → :meth:`PlannerRunner.ask` within
    ``deadline_fraction·Δt`` → :meth:`Cycle.finish`: the next tick's commands and record; the
-   tick's events are published at once.
+   tick's events are published at once;
+5. with the time left before the next deadline (less ``prefetch_reserve_s``), compute the
+   coming columns of the path's map (up to ``prefetch_ahead`` beyond the step, in batches of
+   about ``prefetch_slice_s`` with a turn of the event loop between two), so the planner's
+   next steps find them ready (they reach its mirror at the next ask) instead of computing
+   them inside their budget.
+
+Arrivals. Samples are taken into the cycle (:meth:`Cycle.accept`: the path and its map) as
+they arrive, not once a tick: the bus calls the loop's listener for each sample, and while
+the clock holds the thread before a deadline it polls the bus. A location put on Zenoh is so
+in the planner's window within a fraction of a millisecond, whatever the tick's phase.
 
 Stopping (``stop`` set): the path is cut, the table brakes to rest within α_max (one tick at
 a time, on schedule), the last record goes out, then the arm holds, the table stops and the
@@ -55,6 +65,7 @@ from scand.links.errors import LinkError
 from scand.links.probe import ProbeLink
 from scand.links.robot import RobotLink
 from scand.links.table import TableLink
+from scand.toolpath import Location
 
 __all__ = [
     "FALLBACK_NAME",
@@ -82,6 +93,7 @@ _PROBE_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxy
 _REOPEN_MIN_S = 0.1  # s, first wait before reopening a failed serial link
 _REOPEN_MAX_S = 2.0  # s, longest wait between reopen attempts
 _SETTLE_S = 0.5  # s, longest wait for the last commands' answers when the loop ends
+_VIRTUAL_BATCH = 32  # columns a prefetch batch computes on a virtual clock
 _SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
 
 
@@ -95,8 +107,10 @@ class LoopClock(Protocol):
         """Seconds on a monotonic clock."""
         ...
 
-    async def wait_until(self, t: float) -> None:
-        """Return at ``t`` (s, this clock) or as soon after as possible."""
+    async def wait_until(self, t: float, poll: Callable[[], None] | None = None) -> None:
+        """Return at ``t`` (s, this clock) or as soon after as possible. A clock that holds
+        the thread before ``t`` (the event loop not running) calls ``poll()`` meanwhile, at
+        least every few tenths of a millisecond."""
         ...
 
 
@@ -106,29 +120,34 @@ class RealClock:
 
     1. ``asyncio.sleep`` until ``early_s`` before the deadline (the loop serves everything
        else meanwhile; it wakes up to ~1 ms late: epoll rounds its timeout up to whole ms);
-    2. a blocking ``time.sleep`` (a kernel high-resolution timer, ~0.1 ms late at worst)
-       until ``spin_s`` before it;
+    2. blocking ``time.sleep`` slices of at most ``poll_s`` (a kernel high-resolution timer,
+       ~0.1 ms late at worst) until ``spin_s`` before it, calling ``poll()`` (the loop takes
+       the samples that arrived) after each;
     3. a spin on ``perf_counter`` for the rest.
 
-    The loop is held for at most ``early_s`` per tick (answers that arrive meanwhile wait
-    that long; nothing is lost); the CPU burns only the spin.
+    The event loop is held for at most ``early_s`` per tick (link answers that arrive
+    meanwhile wait that long; nothing is lost, and arriving samples are polled); the CPU
+    burns only the spin.
     """
 
-    def __init__(self, early_s: float = 3e-3, spin_s: float = 3e-4) -> None:
+    def __init__(self, early_s: float = 1.5e-3, spin_s: float = 2e-4,
+                 poll_s: float = 2e-4) -> None:
         self.early_s = early_s  # s, the event loop is given back this long before a deadline
         self.spin_s = spin_s  # s, spun before each deadline
+        self.poll_s = poll_s  # s, longest blocking sleep between two polls
 
     def now(self) -> float:
         """``time.perf_counter()`` (s)."""
         return time.perf_counter()
 
-    async def wait_until(self, t: float) -> None:
-        """Return at ``t`` (s, ``perf_counter``): asyncio sleep, blocking sleep, spin."""
+    async def wait_until(self, t: float, poll: Callable[[], None] | None = None) -> None:
+        """Return at ``t`` (s, ``perf_counter``): asyncio sleep, polled sleeps, spin."""
         delay = t - time.perf_counter() - self.early_s
         await asyncio.sleep(delay if delay > 0.0 else 0.0)
-        rest = t - time.perf_counter() - self.spin_s
-        if rest > 0.0:
-            time.sleep(rest)
+        while (rest := t - time.perf_counter() - self.spin_s) > 0.0:
+            time.sleep(min(rest, self.poll_s))
+            if poll is not None:
+                poll()
         while time.perf_counter() < t:
             pass
 
@@ -143,8 +162,9 @@ class VirtualClock:
         """The virtual time (s)."""
         return self.t
 
-    async def wait_until(self, t: float) -> None:
-        """Jump to ``t`` (never back) and let other tasks run once."""
+    async def wait_until(self, t: float, poll: Callable[[], None] | None = None) -> None:
+        """Jump to ``t`` (never back) and let other tasks run once (``poll`` is not needed:
+        the event loop runs)."""
         self.t = max(self.t, t)
         await asyncio.sleep(0)
 
@@ -160,6 +180,9 @@ class LoopOptions:
     report_every_s: float = 1.0  # least interval between two "late" events
     samples: int = 10_000  # size of each statistics ring (jitter, work, issue spread)
     settle_s: float = _SETTLE_S  # wait for the last answers when the loop ends
+    prefetch_ahead: int = 512  # columns of the path's map computed ahead of the step
+    prefetch_slice_s: float = 1e-3  # longest batch of columns between two event-loop turns
+    prefetch_reserve_s: float = 2e-3  # no batch is started closer than this to a deadline
 
 
 def percentile(values: Iterable[float], q: float) -> float | None:
@@ -376,7 +399,11 @@ class Loop:
         self._late_unreported = 0
         self._last_late_report = -math.inf
         self._late_report: tuple[float, int, float] | None = None  # to publish this tick
+        self._column_s = 5e-4  # s, running estimate of one prefetched column's cost
         self._log = structlog.get_logger("scand.daemon.loop")
+        set_listener = getattr(bus, "set_listener", None)
+        if set_listener is not None:
+            set_listener(self._accept_arrivals)
 
     # ------------------------------------------------------------------ running
 
@@ -385,9 +412,12 @@ class Loop:
         due: float | None = self.clock.now()
         try:
             while due is not None:
-                await self.clock.wait_until(due)
+                await self.clock.wait_until(due, self._accept_arrivals)
                 due = await self.tick(due, stop)
         finally:
+            set_listener = getattr(self.bus, "set_listener", None)
+            if set_listener is not None:
+                set_listener(None)
             await self._shutdown()
         return self.stats
 
@@ -422,6 +452,8 @@ class Loop:
         await self._plan()
         if self._stopping and self.cycle.table.omega == 0.0 and self.cycle.move is None:
             self._final = True
+        elif not self._stopping:
+            await self._prefetch(due + self.dt - self.options.prefetch_reserve_s)
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
         if self.heartbeat is not None:
@@ -672,19 +704,74 @@ class Loop:
 
     # ------------------------------------------------------------------ planning
 
+    def _accept_arrivals(self) -> None:
+        """Take the samples that arrived into the cycle now (the bus's listener, the clock's
+        poll). While stopping, they are refused with an event (no path runs any more)."""
+        received = self.bus.drain()
+        if not received:
+            return
+        items = [item for r in received for item in r.items]
+        if self._stopping:
+            self._refuse(items)
+            return
+        self.cycle.accept(items)
+        self._track_path_start()
+
+    def _refuse(self, items: list[Any]) -> None:
+        """Report locations that arrived while scand stops: not run, not measured."""
+        seqs = [item.seq for item in items if isinstance(item, Location)]
+        if seqs:
+            self.publish_event({"kind": "rejected", "seq": seqs[0],
+                                "seq_last": seqs[-1] if len(seqs) > 1 else None,
+                                "reason": f"{len(seqs)} location{'s' if len(seqs) > 1 else ''}"
+                                          " arrived while scand is stopping: not measured"})
+
+    async def _prefetch(self, until: float) -> None:
+        """Compute the coming columns of the path's map until ``until`` (s, loop clock; see
+        the module docstring). Deterministic in what it computes when the clock stands
+        still (a virtual clock: everything up to ``prefetch_ahead``)."""
+        opts = self.options
+        while True:
+            cycle = self.cycle
+            maps = cycle.maps
+            if maps is None or cycle.path_done:
+                return
+            j0 = max(cycle.k + 1, maps.first_retained)
+            end = min(len(maps), j0 + opts.prefetch_ahead)
+            if j0 >= end:
+                return
+            j = maps.first_missing(j0, end)
+            if isinstance(self.clock, VirtualClock):  # the same batches on every run
+                n = min(end - j, _VIRTUAL_BATCH)
+            else:
+                left = until - self.clock.now()
+                n = min(end - j, max(1, int(opts.prefetch_slice_s / self._column_s)),
+                        int(left / self._column_s))
+            if j >= end or n < 1:
+                return
+            t0 = time.perf_counter()
+            done = maps.prefetch(j, j + n)
+            if done:
+                per = (time.perf_counter() - t0) / done
+                self._column_s = max(1e-5, 0.7 * self._column_s + 0.3 * per)
+            await asyncio.sleep(0)  # link answers and arrivals between two batches
+
     async def _plan(self) -> None:
         """drain → begin → ask → finish: the next tick's commands; this tick's events."""
         cycle = self.cycle
         received = self.bus.drain()
-        arrivals = [] if self._stopping else [item for r in received for item in r.items]
-        ctx = cycle.begin(arrivals)
+        items = [item for r in received for item in r.items]
+        if self._stopping:
+            self._refuse(items)
+            items = []
+        ctx = cycle.begin(items)
         self._track_path_start()
         cut_off = False
         if ctx is None:
             out = cycle.finish(None)
         else:
             cut_off = self.runner.cut_off
-            answer = await self.runner.ask(ctx)
+            answer = await self.runner.ask(ctx, self._accept_arrivals)
             out = cycle.finish(answer.answer, missed=answer.missed, error=answer.error)
         record = out.record
         if record["fallback"]:
