@@ -413,6 +413,9 @@ def evaluate_pairs(cell: Cell, theta: ArrayLike, M: ArrayLike) -> MapValues:
 # --------------------------------------------------------------------------- the cache
 
 
+_MEMO_SIZE = 16  # value_at answers remembered per map
+
+
 class ColumnBlock(NamedTuple):
     """Computed columns ``j0 ..`` of a map (copies): f ``(n_angles, k)``, valid (bool) and,
     when the map stores them, q ``(n_angles, k, 6)`` float32 rad."""
@@ -455,6 +458,7 @@ class MapCache:
         self._first = 0  # first retained column
         self._n = 0  # number of locations so far
         self._alloc(64)
+        self._memo: dict[tuple[float, int], PointValue] = {}  # value_at's last answers
         if T_L is not None:
             self.extend(T_L)
 
@@ -659,10 +663,27 @@ class MapCache:
 
     def value_at(self, theta_rad: float, j: int) -> PointValue:
         """Exact value at a continuous table angle (rad, any real) for location ``j``: IK at
-        that angle, not the grid's nearest row. The planners' output uses it."""
+        that angle, not the grid's nearest row. The planners' output uses it.
+
+        The last few answers are remembered (a step's angle is asked about by the planner,
+        by the answer's check and by the arm's target, each an IK of its own otherwise);
+        a remembered ``q`` is returned as a read-only array."""
         self._check_one(j)
-        v = self.values_at(np.array([float(theta_rad)]), np.array([j]))
-        return PointValue(float(v.f[0]), float(v.f_joints[0]), v.q[0], bool(v.valid[0]))
+        key = (float(theta_rad), int(j))
+        if j < self._first:
+            raise ReleasedColumnError(
+                f"column {j} was released (columns before {self._first} are no longer kept)")
+        hit = self._memo.get(key)
+        if hit is not None:
+            return hit
+        v = self.values_at(np.array([key[0]]), np.array([j]))
+        q = v.q[0].copy()
+        q.setflags(write=False)
+        out = PointValue(float(v.f[0]), float(v.f_joints[0]), q, bool(v.valid[0]))
+        if len(self._memo) >= _MEMO_SIZE:
+            del self._memo[next(iter(self._memo))]  # the oldest
+        self._memo[key] = out
+        return out
 
     def values_at(self, theta_rad: ArrayLike, j: ArrayLike) -> MapValues:
         """Exact values at pairs (``theta_rad[k]``, location ``j[k]``), each ``(K,)``."""

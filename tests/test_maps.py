@@ -435,3 +435,60 @@ def test_builtin_patterns_are_reachable_but_the_round_ones_need_the_table_to_tur
         whole_path_from_one_angle = valid.all(axis=1).any()
         if name in ("cylindrical", "spherical"):
             assert not whole_path_from_one_angle, name
+
+
+def test_prefetch_and_adopt_hand_computed_columns_to_another_map() -> None:
+    T_L = arc(40)
+    n = CELL.n_angles
+    loop_map = MapCache(CELL, T_L, store_q=False)
+    assert loop_map.first_missing(0, 40) == 0
+    assert loop_map.prefetch(5, 12) == 7
+    assert loop_map.prefetch(5, 12) == 0  # nothing is computed twice
+    assert loop_map.first_missing(0, 40) == 0
+    assert loop_map.first_missing(5, 40) == 12
+    assert loop_map.first_missing(5, 12) == 12  # all computed: the end
+    with pytest.raises(ValueError, match="not all computed"):
+        loop_map.computed_block(4, 12)
+    block = loop_map.computed_block(5, 12)
+    assert block.j0 == 5
+    assert block.f.shape == (n, 7)
+    assert block.q is None
+
+    mirror = MapCache(CELL, T_L, store_q=False)
+    mirror.prefetch(6, 7)  # one it has already: kept, not overwritten
+    before = mirror.cells_computed
+    assert mirror.adopt(block) == 6
+    assert mirror.cells_computed == before  # adopted, not computed
+    np.testing.assert_array_equal(mirror.columns(5, 12), loop_map.columns(5, 12))
+    np.testing.assert_array_equal(mirror.valid_columns(5, 12), loop_map.valid_columns(5, 12))
+    assert mirror.cells_computed == before  # reading them computes nothing
+    ref = evaluate(CELL, grid_angles(n), flange_targets(CELL.arm, T_L[5:12]))
+    np.testing.assert_array_equal(mirror.columns(5, 12), ref.f)
+
+    # a map that keeps q cannot take columns without q (it computes them itself)
+    with_q = MapCache(CELL, T_L)
+    assert with_q.adopt(block) == 0
+    # released columns are skipped, columns beyond the map's locations too
+    short = MapCache(CELL, T_L[:9], store_q=False)
+    short.release_before(7)
+    assert short.adopt(block) == 2  # columns 7 and 8
+    assert short.first_missing(7, 9) == 9
+
+
+def test_value_at_remembers_its_answers_exactly() -> None:
+    cache = MapCache(CELL, arc(4))
+    first = cache.value_at(0.3, 2)
+    again = cache.value_at(0.3, 2)
+    assert again is first  # remembered
+    with pytest.raises(ValueError, match="read-only"):
+        again.q[0] = 1.0  # nobody can change a remembered answer
+    fresh = MapCache(CELL, arc(4)).value_at(0.3, 2)
+    assert (fresh.f, fresh.f_joints, fresh.valid) == (first.f, first.f_joints, first.valid)
+    np.testing.assert_array_equal(fresh.q, first.q)
+    for i in range(40):  # bounded: old answers are forgotten, new ones stay right
+        cache.value_at(0.01 * i, 1)
+    assert len(cache._memo) <= 16
+    assert cache.value_at(0.3, 2).f == first.f
+    cache.release_before(3)
+    with pytest.raises(ReleasedColumnError):
+        cache.value_at(0.3, 2)

@@ -357,8 +357,9 @@ class PlannerRunner:
                 poses = np.concatenate([np.repeat(poses[:1], first - self._handed, axis=0),
                                         poses])
             self._handed = n
-        # the loop's computed columns from the last handed one on, as far as they run on
-        j0 = max(self._cols_handed, maps.first_retained)
+        # the loop's computed columns from the last handed one (or the next step) on, as far
+        # as they run on without a gap (columns behind the step are left to the mirror)
+        j0 = min(n, max(self._cols_handed, maps.first_retained, ctx.k + 1))
         j1 = maps.first_missing(j0, n) if j0 < n else j0
         block = maps.computed_block(j0, j1) if j1 > j0 else None
         self._cols_handed = max(self._cols_handed, j1)

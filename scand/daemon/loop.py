@@ -32,7 +32,9 @@ One tick, at its deadline:
    coming columns of the path's map (up to ``prefetch_ahead`` beyond the step, in batches of
    about ``prefetch_slice_s`` with a turn of the event loop between two), so the planner's
    next steps find them ready (they reach its mirror at the next ask) instead of computing
-   them inside their budget.
+   them inside their budget. Columns within ``prefetch_urgent`` of the step are computed as
+   soon as they are known; farther ones wait until ``prefetch_batch`` of them are missing
+   (one column alone costs about three times its share of a batch).
 
 Arrivals. Samples are taken into the cycle (:meth:`Cycle.accept`: the path and its map) as
 they arrive, not once a tick: the bus calls the loop's listener for each sample, and while
@@ -181,6 +183,8 @@ class LoopOptions:
     samples: int = 10_000  # size of each statistics ring (jitter, work, issue spread)
     settle_s: float = _SETTLE_S  # wait for the last answers when the loop ends
     prefetch_ahead: int = 512  # columns of the path's map computed ahead of the step
+    prefetch_urgent: int = 320  # columns ahead that planners read soon: computed at once
+    prefetch_batch: int = 8  # columns beyond those are computed once this many are missing
     prefetch_slice_s: float = 1e-3  # longest batch of columns between two event-loop turns
     prefetch_reserve_s: float = 2e-3  # no batch is started closer than this to a deadline
 
@@ -741,6 +745,8 @@ class Loop:
             if j0 >= end:
                 return
             j = maps.first_missing(j0, end)
+            if j >= j0 + opts.prefetch_urgent and end - j < opts.prefetch_batch:
+                return  # not needed soon: wait until a whole (cheaper) batch is missing
             if isinstance(self.clock, VirtualClock):  # the same batches on every run
                 n = min(end - j, _VIRTUAL_BATCH)
             else:
