@@ -19,6 +19,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "scand.commands.toolpath",
     "scand.commands.map",
     "scand.commands.run",
+    "scand.commands.router",
 )
 
 
