@@ -31,9 +31,14 @@ import msgspec
 import numpy as np
 
 __all__ = [
+    "ACL_MESSAGES",
     "CONFIGURATIONS",
     "DEFAULT_PLANNERS",
     "ENDPOINT_PROTOCOLS",
+    "AccessControlConfig",
+    "AclPolicy",
+    "AclRule",
+    "AclSubject",
     "Box",
     "CellConfig",
     "ClearanceConfig",
@@ -305,6 +310,68 @@ class TlsConfig(_Section, kw_only=True):
     mutual: bool = False  # require and check the peer's certificate
 
 
+AclPermission = Literal["allow", "deny"]
+AclMessage = Literal[
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
+"""A Zenoh 1.x message kind an access-control rule filters."""
+AclFlow = Literal["ingress", "egress"]
+AclLinkProtocol = Literal[
+    "tcp", "udp", "tls", "quic", "serial", "unixpipe", "unixsock-stream", "vsock", "ws"
+]
+
+ACL_MESSAGES: tuple[str, ...] = get_args(AclMessage)
+"""The message kinds of ``zenoh.access_control.rules[i].messages``."""
+
+
+class AclRule(_Section, kw_only=True):
+    """One rule of Zenoh's access control: ``permission`` for ``messages`` on ``key_exprs``."""
+
+    id: str  # unique among the rules; policies name it
+    permission: AclPermission
+    messages: tuple[AclMessage, ...]  # at least one
+    key_exprs: tuple[str, ...]  # Zenoh key expressions (full keys: "scand/cell1/toolpath")
+    flows: tuple[AclFlow, ...] = ("ingress", "egress")  # which direction it filters
+
+
+class AclSubject(_Section, kw_only=True):
+    """Who a policy applies to: every key left out matches anyone; values in one list are
+    alternatives (OR), the lists together must all match (AND)."""
+
+    id: str  # unique among the subjects; policies name it
+    interfaces: tuple[str, ...] | None = None  # local network interfaces ("lo", "eth0")
+    cert_common_names: tuple[str, ...] | None = None  # CN of the peer's certificate (mTLS)
+    usernames: tuple[str, ...] | None = None  # Zenoh user-password authentication names
+    link_protocols: tuple[AclLinkProtocol, ...] | None = None  # "tls", "tcp", …
+    zids: tuple[str, ...] | None = None  # Zenoh ids of the peers (hex)
+
+
+class AclPolicy(_Section, kw_only=True):
+    """Applies ``rules`` to ``subjects`` (both lists of ids)."""
+
+    id: str = ""  # optional name, unique when given
+    rules: tuple[str, ...]
+    subjects: tuple[str, ...]
+
+
+class AccessControlConfig(_Section, kw_only=True):
+    """Zenoh's access control (ACL): off by default. Mirrors Zenoh 1.x ``access_control``."""
+
+    enabled: bool = False
+    default_permission: AclPermission = "deny"  # for messages no rule of a policy matches
+    rules: tuple[AclRule, ...] = ()
+    subjects: tuple[AclSubject, ...] = ()
+    policies: tuple[AclPolicy, ...] = ()
+
+
 class ZenohConfig(_Section, kw_only=True):
     """Zenoh session settings; by default a peer listening on loopback only."""
 
@@ -316,6 +383,7 @@ class ZenohConfig(_Section, kw_only=True):
     prefix: str = ""  # key prefix; empty means "scand/<cell.id>"
     encoding: Encoding = "json"  # encoding of state records
     tls: TlsConfig = msgspec.field(default_factory=TlsConfig)
+    access_control: AccessControlConfig = msgspec.field(default_factory=AccessControlConfig)
 
 
 # ------------------------------------------------------------------------- daemon
@@ -846,6 +914,7 @@ def _zenoh_problems(z: ZenohConfig, p: str = "zenoh") -> Problems:
             why = f"must be a Zenoh key without wildcards or empty chunks, got {z.prefix!r}"
             yield f"{p}.prefix", why
     yield from _tls_problems(z, f"{p}.tls")
+    yield from _acl_problems(z, f"{p}.access_control")
 
 
 def _secure(endpoints: tuple[str, ...]) -> bool:
@@ -864,6 +933,65 @@ def _tls_problems(z: ZenohConfig, p: str) -> Problems:
     if (tls.mutual or _secure(z.connect)) and not tls.root_ca:
         why = "mutual TLS" if tls.mutual else "a tls/ or quic/ connect endpoint"
         yield f"{p}.root_ca", f"{why} needs root_ca"
+
+
+_ACL_ID_RE = re.compile(r"^[^\s].{0,127}$")  # a non-empty id, at most 128 characters
+
+
+def _acl_ids(items: tuple[Any, ...], p: str, what: str) -> Problems:
+    """Ids of ``items`` (rules, subjects, policies) must be non-empty and unique."""
+    seen: set[str] = set()
+    for i, item in enumerate(items):
+        if not item.id and what == "policies":
+            continue  # a policy's id is optional
+        if not _ACL_ID_RE.match(item.id):
+            yield f"{p}.{what}[{i}].id", f"must be 1–128 characters, not blank, got {item.id!r}"
+        elif item.id in seen:
+            yield f"{p}.{what}[{i}].id", f"duplicate id {item.id!r}"
+        seen.add(item.id)
+
+
+def _acl_problems(z: ZenohConfig, p: str) -> Problems:
+    """Access control: unique ids, non-empty lists, policies naming known rules and
+    subjects, certificate common names only with mutual TLS, and no ACL that denies all."""
+    acl = z.access_control
+    yield from _acl_ids(acl.rules, p, "rules")
+    yield from _acl_ids(acl.subjects, p, "subjects")
+    yield from _acl_ids(acl.policies, p, "policies")
+    for i, rule in enumerate(acl.rules):
+        for name in ("messages", "key_exprs", "flows"):
+            if not getattr(rule, name):
+                yield f"{p}.rules[{i}].{name}", "must not be empty"
+        for j, key in enumerate(rule.key_exprs):
+            if not key or key.startswith("/") or key.endswith("/") or "//" in key:
+                why = f"not a Zenoh key expression (empty chunk or leading/trailing /): {key!r}"
+                yield f"{p}.rules[{i}].key_exprs[{j}]", why
+    for i, subject in enumerate(acl.subjects):
+        for name in ("interfaces", "cert_common_names", "usernames", "link_protocols", "zids"):
+            values = getattr(subject, name)
+            if values is not None and not values:
+                yield (f"{p}.subjects[{i}].{name}",
+                       "must not be empty: leave the key out to match any")
+        if subject.cert_common_names and not z.tls.mutual:
+            yield (f"{p}.subjects[{i}].cert_common_names",
+                   "a peer shows its certificate only under mutual TLS: set zenoh.tls.mutual = "
+                   "true and use tls/ or quic/ endpoints")
+    rule_ids = {r.id for r in acl.rules}
+    subject_ids = {s.id for s in acl.subjects}
+    for i, policy in enumerate(acl.policies):
+        for name, known in (("rules", rule_ids), ("subjects", subject_ids)):
+            ids = getattr(policy, name)
+            if not ids:
+                yield f"{p}.policies[{i}].{name}", "must not be empty"
+            for j, ref in enumerate(ids):
+                if ref not in known:
+                    listed = ", ".join(sorted(known)) or "none"
+                    yield (f"{p}.policies[{i}].{name}[{j}]",
+                           f"no {name[:-1]} has the id {ref!r} (ids: {listed})")
+    if acl.enabled and acl.default_permission == "deny" and not acl.policies:
+        yield (f"{p}.policies",
+               "access control is enabled with default_permission = \"deny\" and no policy: "
+               "every message would be denied")
 
 
 def _daemon_problems(d: DaemonConfig, p: str = "daemon") -> Problems:

@@ -82,9 +82,10 @@ def run(args: argparse.Namespace) -> int:
                 return die(f"--{flag} needs --sim", EXIT_USAGE)
     if args.steps is not None and args.steps < 1:
         return die(f"--steps: must be ≥ 1, got {args.steps}", EXIT_USAGE)
+    path = config_path(args.config, sim=args.sim)
     try:
-        config = demo_config(load_config(config_path(args.config, sim=args.sim)),
-                             rate_hz=args.rate, planner=args.planner)
+        config = demo_config(load_config(path), rate_hz=args.rate, planner=args.planner)
+        check_zenoh(config, path or "scand/data/scand.toml")
     except ConfigError as exc:
         return die(str(exc), EXIT_CONFIG)
     except ValueError as exc:
@@ -95,6 +96,16 @@ def run(args: argparse.Namespace) -> int:
                                  args.steps or DEFAULT_STEPS, args.picture or DEFAULT_PICTURE))
     configure_logging(config.daemon.log_format)
     return asyncio.run(_daemon(config))
+
+
+def check_zenoh(config: Config, source: str) -> None:
+    """Check ``[zenoh]`` as the bus will use it, before anything starts: the TLS files can be
+    read and Zenoh accepts every value (access-control key expressions included). Raises
+    :class:`~scand.config.ConfigError` naming ``source`` (the config file) and the key."""
+    from scand.daemon.zenoh_config import build_zenoh_config, check_tls_files
+
+    check_tls_files(config.zenoh, source=source)
+    build_zenoh_config(config.zenoh, source=source)
 
 
 async def _guarded(coro: Awaitable[int]) -> int:

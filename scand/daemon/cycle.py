@@ -54,7 +54,8 @@ class Commands:
 
     ``theta``, ``omega``: the table's setpoint at that tick (rad, rad/s); ``alpha`` (rad/s²):
     the acceleration of the tick that ends at this setpoint (the next one is not planned yet
-    when it is issued; the loop's state record carries SPEC's "from this tick to the next");
+    when it is issued; the loop's state record carries SPEC's "from this tick to the next"),
+    0 for a setpoint at rest (the drive's feed-forward must not carry braking past it);
     ``q``: the arm's joint target (rad) or None to hold where it is; ``pulse_seq``: the
     location the probe measures then, or None.
     """
@@ -254,7 +255,11 @@ class Cycle:
     def _table_only(self, alpha: float) -> Commands:
         cmd = govern_table(self.cell, self.table, alpha)
         self.table = cmd.state
-        return Commands(self.tick, cmd.state.theta, cmd.state.omega, cmd.alpha, None, None)
+        # A setpoint at rest carries no feed-forward acceleration: the drive extrapolates
+        # from it until the next one comes, and the braking that led here must not go on
+        # (turn the table back) if the next one is late.
+        alpha_ff = 0.0 if cmd.state.omega == 0.0 else cmd.alpha
+        return Commands(self.tick, cmd.state.theta, cmd.state.omega, alpha_ff, None, None)
 
     def _idle(self) -> Commands:
         """No next location: brake to rest, the arm holds. A stall is reported once."""

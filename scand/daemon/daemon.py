@@ -19,6 +19,17 @@ closing what it opened (in reverse) whatever happens:
 Then the links are closed, then the simulators, then the bus. Signals are the caller's
 business (``scand run`` sets ``stop_event`` on SIGTERM and SIGINT).
 
+At start the daemon reports what the devices tell of the previous run (:class:`StartFindings`):
+the ``started`` event carries the table's angle as found (``theta_found``, where the first
+tick starts, at rest), its speed and status flags at the first encoder read, the probe's
+count and last seq since its last ``ARM``, and ``unclean_stop``: the table controller's
+watchdog had stopped the table, or it was still tracking a setpoint nobody sent any more,
+so the previous run ended without a clean stop (killed, crashed, stalled, or its table link
+cut). Then the probe's last seq is the last location measured of the path that was cut, and
+a ``previous_run`` event repeats the report right after the next ``path_start`` (for a
+generator that subscribed after the start). scand keeps no state on disk: the devices are
+the record.
+
 Under systemd (``NOTIFY_SOCKET`` set, :mod:`scand.ops.sdnotify`) the daemon says
 ``READY=1`` once the bus is open and the links are up, just before the first tick; the loop
 pings ``WATCHDOG=1`` while its ticks run on time and updates ``STATUS=`` at most once a
@@ -49,23 +60,25 @@ from scand.daemon.bus import Bus, PlanRequest
 from scand.daemon.cycle import Cycle
 from scand.daemon.deadline import DEFAULT_CUTOFF_AFTER, PlannerRunner
 from scand.daemon.loop import LinkEventQueue, Links, Loop, LoopClock, LoopOptions
+from scand.links.errors import LinkError
 from scand.links.probe import open_probe_link
 from scand.links.robot import open_robot_link
-from scand.links.table import open_table_link
+from scand.links.table import TableFlags, open_table_link
 from scand.ops.sdnotify import Heartbeat, Notifier
 from scand.planning.interface import Planner, PlannerError, TableState
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from scand.links.probe import SerialProbeLink
+    from scand.links.probe import ProbeCount, SerialProbeLink
     from scand.links.robot import TcpRobotLink
     from scand.links.sim.probe import ProbeSimulator
     from scand.links.sim.robot import RobotSimulator
     from scand.links.sim.table import TableSimulator
     from scand.links.table import SerialTableLink
 
-__all__ = ["DaemonSummary", "Running", "plan_handler", "run_daemon", "sim_devices"]
+__all__ = ["DaemonSummary", "Running", "StartFindings", "plan_handler", "run_daemon",
+           "sim_devices"]
 
 #: Python's thread switch interval while the daemon runs (s): a planner thread computing in
 #: pure Python holds the GIL for at most this long before the loop thread gets it back.
@@ -194,16 +207,83 @@ def plan_handler(config: Config, cell: Cell) -> Callable[[PlanRequest], bytes]:
     return handle
 
 
-async def _table_at_rest(table: SerialTableLink) -> float:
-    """The table's encoder angle (rad) once at rest (stopping it first if it moves)."""
+@dataclass(frozen=True)
+class StartFindings:
+    """What the devices told at start of where things are and how the previous run ended."""
+
+    theta_rad: float  # rad, the table's encoder angle once at rest: where the first tick starts
+    omega_rad_s: float  # rad/s, the table's speed at the first encoder read
+    flags: TableFlags  # the table controller's status at the first encoder read
+    probe: ProbeCount | None  # the probe's count and last seq since its last ARM (None: unread)
+
+    @property
+    def watchdog_stopped(self) -> bool:
+        """The table controller's own watchdog had stopped the table (setpoints had ceased
+        without a STOP)."""
+        return bool(self.flags & TableFlags.WATCHDOG)
+
+    @property
+    def still_tracking(self) -> bool:
+        """The table was moving on a setpoint nobody sends any more (not braking on a STOP)."""
+        return abs(self.omega_rad_s) > 1e-6 and not self.flags & TableFlags.STOPPING
+
+    @property
+    def unclean_stop(self) -> bool:
+        """The previous run ended without a clean stop (a clean stop ends with the table at
+        rest or braking on a STOP, and its watchdog untripped)."""
+        return self.watchdog_stopped or self.still_tracking
+
+    def fields(self) -> dict[str, Any]:
+        """The ``started`` / ``previous_run`` event fields (deg, deg/s)."""
+        probe = self.probe
+        return {
+            "theta_found": math.degrees(self.theta_rad),
+            "omega_found": math.degrees(self.omega_rad_s),
+            "table_flags": [f.name for f in TableFlags if f and f in self.flags],
+            "unclean_stop": self.unclean_stop,
+            "probe_count": None if probe is None else probe.count,
+            "probe_last_seq": None if probe is None else probe.last_seq,
+        }
+
+    def describe(self) -> str:
+        """The findings in words, for the events' ``reason``."""
+        text = f"table found at {math.degrees(self.theta_rad):.3f} deg"
+        if abs(self.omega_rad_s) > 1e-6:
+            text += f" (moving at {math.degrees(self.omega_rad_s):.3f} deg/s: stopped it first)"
+        if self.unclean_stop:
+            why = ("its controller's watchdog had stopped it" if self.watchdog_stopped
+                   else "it was still tracking the last setpoint")
+            text += (f"; the previous run ended without a clean stop ({why}: scand was "
+                     "killed, crashed or stalled, or its table link was cut)")
+        if self.probe is not None:
+            last = "none" if self.probe.last_seq is None else str(self.probe.last_seq)
+            text += (f"; the probe registered {self.probe.count} pulses since its last ARM, "
+                     f"the last at seq {last}")
+            if self.unclean_stop:
+                text += " (the last location measured of the path that was cut)"
+        return text
+
+
+async def _table_at_rest(table: SerialTableLink) -> tuple[float, float, TableFlags]:
+    """``(θ rad once at rest, ω rad/s and flags at the first read)``: the table's encoder,
+    stopping it first if it moves."""
     reading = await table.encoder()
+    omega, flags = reading.omega_rad_s, reading.flags
     if abs(reading.omega_rad_s) > 1e-6:
         await table.stop()
         async with asyncio.timeout(_START_REST_S):
             while abs(reading.omega_rad_s) > 1e-6:
                 await asyncio.sleep(0.05)
                 reading = await table.encoder()
-    return reading.theta_rad
+    return reading.theta_rad, omega, flags
+
+
+async def _probe_count(probe: SerialProbeLink) -> ProbeCount | None:
+    """The probe's count since its last ARM, or None when it does not answer that."""
+    try:
+        return await probe.count()
+    except LinkError:
+        return None
 
 
 async def run_daemon(
@@ -276,7 +356,10 @@ async def run_daemon(
         table_sim, robot_sim, probe_sim = devs.table_sim, devs.robot_sim, devs.probe_sim
         link_events.drain()  # the links' own "link_up" at opening: the start event says it
 
-        theta0 = await _table_at_rest(table)
+        theta0, omega_found, flags_found = await _table_at_rest(table)
+        findings = StartFindings(theta0, omega_found, flags_found, await _probe_count(probe))
+        if findings.unclean_stop:
+            log.warning("previous run ended without a clean stop", **findings.fields())
         stall_ticks = max(1, math.ceil(config.daemon.stall_timeout_s / cell.dt - 1e-9))
         cycle = Cycle(cell, name, stall_ticks=stall_ticks, initial=TableState(theta0, 0.0))
         if (actual := robot.actual_q()) is not None:
@@ -287,11 +370,18 @@ async def run_daemon(
         stack.callback(runner.close)
         cycle.bind_planner(cast(Planner, runner))  # resets go through the worker thread
 
+        previous_run = [findings] if findings.unclean_stop else []  # said once more
+
         def publish(kind: str, payload: dict[str, Any]) -> None:
             if kind == "event":
                 events[str(payload.get("kind"))] += 1
             if on_publish is not None:
                 on_publish(kind, payload)
+            if kind == "event" and payload.get("kind") == "path_start" and previous_run:
+                found = previous_run.pop()  # after the first path_start: once, not nested
+                loop.publish_event({"kind": "previous_run", "path": payload.get("path"),
+                                    "reason": f"before this start: {found.describe()}",
+                                    **found.fields()})
 
         links = Links(table=table, robot=robot, probe=probe)
         heartbeat = Heartbeat(notifier, period_s=cell.dt,
@@ -299,7 +389,7 @@ async def run_daemon(
         loop = Loop(cycle, runner, bus, links, link_events=link_events, clock=clock,
                     options=loop_options, on_publish=publish, heartbeat=heartbeat)
         loop.publish_event({"kind": "started", "reason": _start_reason(
-            name, cell, devices, table, robot, probe, theta0)})
+            name, cell, devices, table, robot, probe, findings), **findings.fields()})
         if on_ready is not None:
             on_ready(Running(config, cell, cycle, runner, loop, bus, links, robot_sim,
                              table_sim, probe_sim))
@@ -353,8 +443,8 @@ def _service_status(loop: Loop) -> str:
 
 
 def _start_reason(name: str, cell: Cell, devices: DevicesConfig, table: SerialTableLink,
-                  robot: TcpRobotLink, probe: SerialProbeLink, theta0: float) -> str:
+                  robot: TcpRobotLink, probe: SerialProbeLink, findings: StartFindings) -> str:
     return (f"scand running: planner {name}, Δt {cell.dt * 1e3:g} ms; table {devices.table.driver} "
-            f"{table.url} at {math.degrees(theta0):.3f} deg; robot {devices.robot.driver} "
-            f"{robot.host}:{robot.port}; probe {devices.probe.driver} {probe.url}")
+            f"{table.url}; robot {devices.robot.driver} {robot.host}:{robot.port}; probe "
+            f"{devices.probe.driver} {probe.url}; {findings.describe()}")
 

@@ -20,6 +20,12 @@ scand key                 Zenoh 1.10 key(s)
 ``zenoh.tls.mutual``      ``enable_mtls``
 ========================  ==============================================================
 
+Access control (``[zenoh.access_control]``, off by default) goes to Zenoh's
+``access_control`` section key by key (``enabled``, ``default_permission``, ``rules``,
+``subjects``, ``policies``), with the same field names; a subject's key left out matches any
+value. Each rule's key expressions are checked with Zenoh's own parser first, so a bad one is
+a :class:`~scand.config.ConfigError` naming it (``zenoh.access_control.rules[0].key_exprs[1]``).
+
 Building a config does no I/O; :func:`check_tls_files` checks that the named files can be
 read (the bus calls it before opening the session).
 """
@@ -32,11 +38,13 @@ import re
 from collections.abc import Iterator
 from typing import Any, NamedTuple
 
+import msgspec
 import zenoh
 
 from scand.config import ConfigError, ZenohConfig
 
 __all__ = [
+    "ACL_KEY",
     "TLS_KEYS",
     "ZenohEntry",
     "build_zenoh_config",
@@ -55,6 +63,10 @@ TLS_KEYS: dict[str, str] = {
     "mutual": f"{_TLS}/enable_mtls",
 }
 """The Zenoh 1.10 keys behind the ``[zenoh.tls]`` settings."""
+
+
+ACL_KEY = "access_control"
+"""The Zenoh 1.10 section behind ``[zenoh.access_control]``."""
 
 
 class ZenohEntry(NamedTuple):
@@ -84,12 +96,29 @@ def _tls_entries(z: ZenohConfig) -> Iterator[ZenohEntry]:
     yield ZenohEntry(TLS_KEYS["mutual"], tls.mutual, "zenoh.tls.mutual")
 
 
+def _acl_entries(z: ZenohConfig) -> Iterator[ZenohEntry]:
+    """The ``access_control`` keys, when any access-control setting is given (else none: Zenoh's
+    own default is off). Optional subject keys left out stay out (they match any value)."""
+    acl = z.access_control
+    if not (acl.enabled or acl.rules or acl.subjects or acl.policies):
+        return
+    p = "zenoh.access_control"
+    yield ZenohEntry(f"{ACL_KEY}/enabled", acl.enabled, f"{p}.enabled")
+    yield ZenohEntry(f"{ACL_KEY}/default_permission", acl.default_permission,
+                     f"{p}.default_permission")
+    for name in ("rules", "subjects", "policies"):
+        items = [{k: v for k, v in msgspec.to_builtins(item).items() if v is not None and v != ""}
+                 for item in getattr(acl, name)]
+        yield ZenohEntry(f"{ACL_KEY}/{name}", items, f"{p}.{name}")
+
+
 def zenoh_config_entries(z: ZenohConfig) -> list[ZenohEntry]:
     """Every Zenoh config value scand sets for ``z``, in insertion order.
 
     ``mode``, ``listen/endpoints`` and ``connect/endpoints`` (lists, possibly empty — an empty
     list means none, never Zenoh's default), ``scouting/multicast/enabled``,
-    ``scouting/gossip/enabled``, then the TLS keys when any TLS setting is given.
+    ``scouting/gossip/enabled``, then the TLS keys when any TLS setting is given, then the
+    access-control keys when any access-control setting is given.
     """
     entries = [
         ZenohEntry("mode", z.mode, "zenoh.mode"),
@@ -99,6 +128,7 @@ def zenoh_config_entries(z: ZenohConfig) -> list[ZenohEntry]:
         ZenohEntry("scouting/gossip/enabled", z.gossip_scouting, "zenoh.gossip_scouting"),
     ]
     entries.extend(_tls_entries(z))
+    entries.extend(_acl_entries(z))
     return entries
 
 
@@ -121,6 +151,7 @@ def build_zenoh_config(z: ZenohConfig, *, source: str = "config") -> zenoh.Confi
     ``source`` names the config file in errors. Raises :class:`~scand.config.ConfigError`
     (key = the scand key) when Zenoh refuses a key or a value. No I/O, no network.
     """
+    _check_acl_key_exprs(z, source)
     config = zenoh.Config()
     for entry in zenoh_config_entries(z):
         try:
@@ -133,6 +164,19 @@ def build_zenoh_config(z: ZenohConfig, *, source: str = "config") -> zenoh.Confi
                 f"{_zenoh_reason(err)}",
             ) from None
     return config
+
+
+def _check_acl_key_exprs(z: ZenohConfig, source: str) -> None:
+    """Raise :class:`~scand.config.ConfigError` naming the first access-control key
+    expression Zenoh's parser refuses (``a/*b``, ``a/$*``)."""
+    for i, rule in enumerate(z.access_control.rules):
+        for j, key in enumerate(rule.key_exprs):
+            try:
+                zenoh.KeyExpr(key)
+            except (zenoh.ZError, ValueError, TypeError) as err:
+                raise ConfigError(source, f"zenoh.access_control.rules[{i}].key_exprs[{j}]",
+                                  f"Zenoh refused the key expression {key!r}: "
+                                  f"{_zenoh_reason(err)}") from None
 
 
 def check_tls_files(z: ZenohConfig, *, source: str = "config") -> None:
