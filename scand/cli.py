@@ -20,6 +20,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "scand.commands.map",
     "scand.commands.run",
     "scand.commands.router",
+    "scand.commands.record",
+    "scand.commands.replay",
 )
 
 

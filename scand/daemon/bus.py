@@ -415,11 +415,14 @@ class Bus:
             depth = self._depth
             if depth + weight <= self._queue_size:
                 assert self._loop is not None
-                try:  # a wake-up for the loop; the sample itself is in the inbox
+                # into the inbox first (inside the lock: in admission order), then the
+                # wake-up: a loop woken by it always finds the sample
+                self._queue.append(received)
+                try:
                     self._loop.call_soon_threadsafe(self._wake)
                 except RuntimeError:  # the loop is closed: close() was not awaited
+                    self._queue.pop()
                     return
-                self._queue.append(received)  # inside the lock: in admission order
                 self._depth = depth + weight
                 stats["max_depth"] = max(stats["max_depth"], self._depth)
                 stats["accepted"] += n_loc
