@@ -409,6 +409,11 @@ class Loop:
         if set_listener is not None:
             set_listener(self._accept_arrivals)
 
+    @property
+    def links_idle(self) -> bool:
+        """No command and no control job (arm, hold, disarm …) is in flight on any link."""
+        return not self._control and not any(lane.busy for lane in self._lanes.values())
+
     # ------------------------------------------------------------------ running
 
     async def run(self, stop: asyncio.Event) -> LoopStats:

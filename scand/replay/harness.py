@@ -36,7 +36,6 @@ import asyncio
 import contextlib
 import json
 import math
-import re
 import socket
 import time
 from collections.abc import Awaitable, Callable, Sequence
@@ -83,7 +82,6 @@ UNCOMPARED_EVENTS = frozenset({"started", "stopped", "late"})
 LINK_TIMEOUT_S = 5.0
 """s, the links' timeouts in a replay (:func:`replay_config`)."""
 
-_LANE_TASK = re.compile(r"^scand-(table|robot|probe)-(\d+|control)$")  # the loop's link tasks
 _WAIT_S = 10.0  # s, longest real-time wait for the bus or a link at one deadline
 _HOLD_POLL_S = 5e-5  # s, poll interval while holding the loop's thread for the bus
 _TOLERANCE_DEG = 1e-9  # deg, records and simulators agree within (rad→deg in two places)
@@ -297,12 +295,6 @@ async def _until(cond: Callable[[], bool], what: str, timeout_s: float = _WAIT_S
         await asyncio.sleep(1e-4)
 
 
-def _links_idle() -> bool:
-    """No command of the loop's to a link is in flight (its link tasks are named
-    ``scand-<link>-<tick>`` and ``scand-<link>-control``)."""
-    return not any(_LANE_TASK.match(t.get_name()) and not t.done() for t in asyncio.all_tasks())
-
-
 class _Harness:
     def __init__(self, config: Config, recording: Recording, *, lead_ticks: int,
                  tail_ticks: int) -> None:
@@ -341,7 +333,8 @@ class _Harness:
             self.next += 1
         if due:
             await self.feeder.deliver(due, running)
-        await _until(_links_idle, "the links to answer their commands")
+        loop = running.loop
+        await _until(lambda: loop.links_idle, "the links to answer their commands")
         tap.poll()
         if self.next < len(self.samples) or self.stop.is_set():
             return
