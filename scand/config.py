@@ -394,6 +394,7 @@ class DaemonConfig(_Section, kw_only=True):
 
     planner: str = "ray_shooting"  # active planner plugin (entry-point name)
     deadline_fraction: float = 0.5  # 1, share of Δt a planner may use, in (0, 1)
+    cutoff_after: int = 20  # ticks, consecutive misses that cut the planner off (0: never)
     stall_timeout_s: float = 1.0  # s, toolpath silence after which the table stops
     queue_size: int = 100000  # locations, bound of the incoming toolpath queue
     log_format: LogFormat = "auto"
@@ -999,6 +1000,8 @@ def _daemon_problems(d: DaemonConfig, p: str = "daemon") -> Problems:
         yield f"{p}.planner", f"must be a plugin name (A-Z a-z 0-9 _ . -), got {d.planner!r}"
     if not 0.0 < d.deadline_fraction < 1.0:
         yield f"{p}.deadline_fraction", f"must lie in (0, 1), got {d.deadline_fraction:g}"
+    if d.cutoff_after < 0:
+        yield f"{p}.cutoff_after", f"must be ≥ 0 (0: never cut off), got {d.cutoff_after}"
     yield from _positive(f"{p}.stall_timeout_s", d.stall_timeout_s, "s")
     yield from _positive(f"{p}.queue_size", d.queue_size)
 

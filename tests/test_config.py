@@ -363,6 +363,7 @@ def test_obstacle_missing_and_bad_fields() -> None:
         ('[devices.robot]\ndriver = "usb"\n', "devices.robot.driver"),
         ("[daemon]\ndeadline_fraction = 1.0\n", "daemon.deadline_fraction"),
         ("[daemon]\ndeadline_fraction = 0\n", "daemon.deadline_fraction"),
+        ("[daemon]\ncutoff_after = -1\n", "daemon.cutoff_after"),
         ('[daemon]\nlog_format = "xml"\n', "daemon.log_format"),
         ('[zenoh]\nmode = "server"\n', "zenoh.mode"),
         ('[zenoh]\nlisten = ["tcp:127.0.0.1:7447"]\n', "zenoh.listen[0]"),

@@ -58,7 +58,7 @@ from scand.cell import Cell
 from scand.config import Config, DevicesConfig
 from scand.daemon.bus import Bus, PlanRequest
 from scand.daemon.cycle import Cycle
-from scand.daemon.deadline import DEFAULT_CUTOFF_AFTER, PlannerRunner
+from scand.daemon.deadline import PlannerRunner
 from scand.daemon.loop import LinkEventQueue, Links, Loop, LoopClock, LoopOptions
 from scand.links.errors import LinkError
 from scand.links.probe import open_probe_link
@@ -293,7 +293,7 @@ async def run_daemon(
     stop_event: asyncio.Event,
     clock: LoopClock | None = None,
     planner: Planner | None = None,
-    cutoff_after: int = DEFAULT_CUTOFF_AFTER,
+    cutoff_after: int | None = None,
     robot_q0_rad: Sequence[float] | None = None,
     loop_options: LoopOptions | None = None,
     on_publish: Callable[[str, dict[str, Any]], None] | None = None,
@@ -306,7 +306,8 @@ async def run_daemon(
     ``sim``: all three links are simulators (whatever the config's drivers). ``clock``: the
     loop's clock (default :class:`~scand.daemon.loop.RealClock`). ``planner``: use this
     planner object instead of ``registry.create(config.daemon.planner, …)`` (tests).
-    ``cutoff_after``: consecutive misses that cut the planner off for the path.
+    ``cutoff_after``: consecutive misses that cut the planner off for the path (default:
+    ``daemon.cutoff_after`` of the config).
     ``robot_q0_rad``: where a simulated arm starts (rad; default all zero). ``on_publish``
     sees every record and event the loop publishes; ``on_ready(running)`` is called once
     everything is up, just before the first tick. ``notifier``: where the systemd
@@ -366,7 +367,8 @@ async def run_daemon(
             cycle.q_cmd = np.array(actual.q_rad, dtype=float)
         budget_s = config.daemon.deadline_fraction * cell.dt if planner_deadline else None
         runner = PlannerRunner(planner, budget_s,
-                               cutoff_after=cutoff_after, name=name)
+                               cutoff_after=(config.daemon.cutoff_after if cutoff_after is None
+                                             else cutoff_after), name=name)
         stack.callback(runner.close)
         cycle.bind_planner(cast(Planner, runner))  # resets go through the worker thread
 
