@@ -465,31 +465,51 @@ class MapCache:
     # ------------------------------------------------------------------ storage
 
     def _alloc(self, capacity: int) -> None:
-        """New buffers of ``capacity`` columns holding the retained ones (never in place, so
-        views handed out before keep their data). Layout: rows (angles) × column slots."""
+        """New buffers of ``capacity`` column slots holding the retained columns (never in
+        place, so views handed out before keep their data), slot 0 at the first retained
+        column.
+
+        Poses and the ``done`` flags are sized for every location; the values (f, valid, q:
+        rows (angles) × column slots) only up to the last computed column (they grow in
+        :meth:`_grow_values` as columns are computed): a path known far ahead costs its poses,
+        not its grid, and no buffer of hundreds of MB is ever touched row by row."""
         live = slice(self._first - self._base, self._n - self._base)
         old = getattr(self, "_M", None)
-        m = self.n_angles
-        # Only `done` needs zeros: a slot is read only once computed (or written, for M, T_L).
         M = np.empty((capacity, 4, 4))
         T_L = np.empty((capacity, 4, 4))
-        f = np.empty((m, capacity))
-        valid = np.empty((m, capacity), dtype=bool)
-        done = np.zeros(capacity, dtype=bool)
-        q = np.empty((m, capacity, 6), dtype=np.float32) if self.store_q else None
+        done = np.zeros(capacity, dtype=bool)  # only `done` needs zeros
+        c = 0  # value slots to carry over: up to the last computed retained column
         if old is not None:
             k = live.stop - live.start
             M[:k], T_L[:k], done[:k] = self._M[live], self._T_L[live], self._done[live]
-            # values only up to the last computed column: the rest is never read before
-            # it is computed, and a long path known far ahead would make this copy long
             computed = np.flatnonzero(done[:k])
             c = int(computed[-1]) + 1 if computed.size else 0
-            values = slice(live.start, live.start + c)
-            f[:, :c], valid[:, :c] = self._f[:, values], self._valid[:, values]
-            if q is not None:
-                q[:, :c] = self._q[:, values]
-        self._M, self._T_L, self._f, self._valid, self._done, self._q = M, T_L, f, valid, done, q
+        self._new_values(max(64, c), carry=(live.start, c) if old is not None else None)
+        self._M, self._T_L, self._done = M, T_L, done
         self._base = self._first
+
+    def _new_values(self, capacity: int, carry: tuple[int, int] | None) -> None:
+        """Value buffers of ``capacity`` slots; ``carry = (from_slot, count)`` copies
+        ``count`` old slots from ``from_slot`` on to slot 0."""
+        m = self.n_angles
+        f = np.empty((m, capacity))
+        valid = np.empty((m, capacity), dtype=bool)
+        q = np.empty((m, capacity, 6), dtype=np.float32) if self.store_q else None
+        if carry is not None and carry[1] > 0:
+            src = slice(carry[0], carry[0] + carry[1])
+            f[:, :carry[1]], valid[:, :carry[1]] = self._f[:, src], self._valid[:, src]
+            if q is not None:
+                q[:, :carry[1]] = self._q[:, src]
+        self._f, self._valid, self._q = f, valid, q
+
+    def _grow_values(self, stop: int) -> None:
+        """Make the value buffers cover slots ``[0, stop)`` (doubling; never in place)."""
+        vcap = self._f.shape[1]
+        if stop <= vcap:
+            return
+        computed = np.flatnonzero(self._done[:vcap])
+        c = int(computed[-1]) + 1 if computed.size else 0
+        self._new_values(max(stop, 2 * vcap), carry=(0, c))
 
     def __len__(self) -> int:
         """Locations appended so far (:attr:`n_locations`)."""
@@ -524,6 +544,13 @@ class MapCache:
         self._M[s:s + k] = flange_targets(self.cell.arm, T)
         self._n += k
 
+    def reserve(self, n: int) -> None:
+        """Make room for ``n`` locations in all (released ones included) at once: a big batch
+        is coming, one allocation instead of a copy at every doubling."""
+        need = n - self._base
+        if need > self._M.shape[0]:
+            self._alloc(need)
+
     def release_before(self, j: int) -> None:
         """Drop every column before ``j`` (clipped to the path's length); asking for one of
         them later raises :class:`ReleasedColumnError`."""
@@ -551,6 +578,7 @@ class MapCache:
         missing = np.flatnonzero(~self._done[s]) + s.start
         if missing.size == 0:
             return
+        self._grow_values(int(missing[-1]) + 1)
         values = _grid(self.cell, self.angles, self._M[missing])
         shape = (self.n_angles, missing.size)
         where: slice | IntArray = missing
@@ -602,6 +630,7 @@ class MapCache:
             return 0
         src = take + (s.start + self._base - block.j0)
         dst = take + s.start
+        self._grow_values(int(dst[-1]) + 1)
         self._f[:, dst] = block.f[:, src]
         self._valid[:, dst] = block.valid[:, src]
         if self._q is not None and block.q is not None:
@@ -660,6 +689,10 @@ class MapCache:
         """Location ``T_L[j]`` (``(4, 4)``, W, mm; a copy)."""
         self._check_one(j)
         return self._T_L[self._slots(j, j + 1).start].copy()
+
+    def locations(self, j0: int, j1: int) -> FloatArray:
+        """Locations ``T_L[j0:j1]`` (``(j1 - j0, 4, 4)``, W, mm; a copy)."""
+        return self._T_L[self._slots(j0, j1)].copy()
 
     def value_at(self, theta_rad: float, j: int) -> PointValue:
         """Exact value at a continuous table angle (rad, any real) for location ``j``: IK at

@@ -24,6 +24,7 @@ import io
 import math
 import os
 import re
+from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ import msgspec
 import numpy as np
 
 from scand.geometry import (
+    RIGID_TOL,
     FloatArray,
     interpolate,
     matrix_to_ypr,
@@ -43,6 +45,7 @@ from scand.geometry import (
 
 __all__ = [
     "DEFAULT_DT",
+    "DEFAULT_KEEP_FINISHED",
     "DEFAULT_MAX_GAP",
     "MAX_PAYLOAD_BYTES",
     "MAX_SEQ",
@@ -87,6 +90,8 @@ PATH_ID_MAX_LEN: Final = 128
 T_TOLERANCE_S: Final = 1e-3
 #: Default bound on a stream's seq jump (slots); a bigger jump is rejected, not filled.
 DEFAULT_MAX_GAP: Final = 10_000
+#: Default number of replaced paths a :class:`PathAssembler` holds for :meth:`take_finished`.
+DEFAULT_KEEP_FINISHED: Final = 1
 
 #: Event kinds emitted by :class:`PathAssembler`.
 REJECTED: Final = "rejected"
@@ -233,8 +238,26 @@ def _matrix_error(T: Sequence[Sequence[float]] | None) -> str | None:
         for j, x in enumerate(row):
             if not math.isfinite(x):
                 return f"T[{i}][{j}] is {x!r}; every number must be finite"
+    if _plainly_rigid(T):
+        return None
     why = rigidity_error(T)
     return None if why is None else f"T is not a rigid transform: {why}"
+
+
+def _plainly_rigid(T: Sequence[Sequence[float]]) -> bool:
+    """True when the (finite, 4x4) ``T`` passes :func:`~scand.geometry.rigidity_error`'s
+    checks, computed on plain floats (a few µs; numpy on 3x3 arrays costs ten times that,
+    and a batch of 100 000 locations is checked one by one). False means "not sure": the
+    caller asks ``rigidity_error`` for the verdict and its reason."""
+    if list(T[3]) != [0.0, 0.0, 0.0, 1.0]:
+        return False
+    (a, b, c, _), (d, e, f, _), (g, h, i, _) = T[0], T[1], T[2]
+    # RᵀR − I, entry by entry (columns of R: (a d g), (b e h), (c f i))
+    err = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+              abs(c * c + f * f + i * i - 1.0), abs(a * b + d * e + g * h),
+              abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return err <= RIGID_TOL * 0.5 and det > 0.0
 
 
 def _path_error(path: str | None) -> str | None:
@@ -335,9 +358,9 @@ def _malformed_reason(err: msgspec.DecodeError, data: bytes, codec: _Codec) -> s
                 if data.startswith(token, pos):
                     sign = data[pos - 1 : pos] if pos > 0 and data[pos - 1 : pos] in b"+-" else b""
                     word = (sign + token).decode()
-                    return (
-                        f"malformed JSON: bare {word} token at byte {pos}; JSON has no NaN "
-                        "or Infinity, every number must be finite"
+                    return (  # the byte where the token starts, its sign included
+                        f"malformed JSON: bare {word} token at byte {pos - len(sign)}; JSON has "
+                        "no NaN or Infinity, every number must be finite"
                     )
     return f"malformed {codec.label}: {msg}"
 
@@ -614,18 +637,24 @@ class PathAssembler:
       current one, or seq 0 after an ended path, starts a new path (``path_start``); an
       unfinished previous path is reported ``path_cut`` with its last seq. A location without
       a path id belongs to the current path.
-    - Nothing accepted is dropped: replaced paths wait in :meth:`take_finished`.
+    - Replaced paths wait in :meth:`take_finished`: the latest ``keep_finished`` of them
+      (older ones are dropped, so a long session that never takes them stays bounded).
     """
 
-    def __init__(self, *, dt: float | None = None, max_gap: int = DEFAULT_MAX_GAP) -> None:
+    def __init__(self, *, dt: float | None = None, max_gap: int = DEFAULT_MAX_GAP,
+                 keep_finished: int | None = DEFAULT_KEEP_FINISHED) -> None:
         """``dt`` (s): when given, ``t`` fields are re-checked; ``max_gap``: the largest jump
-        (slots) that is filled with not-measured slots rather than rejected."""
+        (slots) that is filled with not-measured slots rather than rejected;
+        ``keep_finished``: how many replaced paths :meth:`take_finished` holds at most (the
+        oldest go first; 0: none is kept, nor copied; None: all of them)."""
         _check_dt(dt)
         if max_gap < 0:
             raise ValueError(f"max_gap must be ≥ 0, got {max_gap}")
+        if keep_finished is not None and keep_finished < 0:
+            raise ValueError(f"keep_finished must be ≥ 0 or None, got {keep_finished}")
         self._dt = dt
         self._max_gap = max_gap
-        self._finished: list[PathSnapshot] = []
+        self._finished: deque[PathSnapshot] = deque(maxlen=keep_finished)
         self._started = False
         self._reset(None)
 
@@ -658,6 +687,12 @@ class PathAssembler:
     def last_seq(self) -> int | None:
         """Highest seq slot of the current path (measured or not), ``None`` before any."""
         return len(self._locations) - 1 if self._locations else None
+
+    @property
+    def last_measured(self) -> int | None:
+        """Highest seq slot of the current path holding a received location, ``None``
+        before any."""
+        return self._last_measured
 
     def __len__(self) -> int:
         return len(self._locations)
@@ -699,8 +734,10 @@ class PathAssembler:
         )
 
     def take_finished(self) -> list[PathSnapshot]:
-        """The paths replaced by a newer one since the last call (oldest first), handed over."""
-        done, self._finished = self._finished, []
+        """The paths replaced by a newer one since the last call (oldest first; at most
+        ``keep_finished``, the latest), handed over."""
+        done = list(self._finished)
+        self._finished.clear()
         return done
 
     # -- feeding -----------------------------------------------------------------------------
@@ -794,13 +831,13 @@ class PathAssembler:
 
     def _retire(self, cut_by: str | None) -> list[Event]:
         """Move the current path to the finished list, reporting it cut when it had no end."""
-        snap = self.snapshot()
-        self._finished.append(snap)
-        if snap.ended or not snap.locations:
+        if self._finished.maxlen != 0:
+            self._finished.append(self.snapshot())
+        if self._ended or not self._locations:
             return []
-        last = len(snap.locations) - 1
-        why = f"{_label(snap.path_id)} cut at seq {last} before its end by {_label(cut_by)}"
-        return [Event(PATH_CUT, last, why, snap.path_id)]
+        last = len(self._locations) - 1
+        why = f"{_label(self._path_id)} cut at seq {last} before its end by {_label(cut_by)}"
+        return [Event(PATH_CUT, last, why, self._path_id)]
 
     def _accept(self, loc: Location) -> list[Event]:
         """Append ``loc`` at its seq, filling a gap before it with not-measured slots."""
@@ -843,6 +880,11 @@ class PathAssembler:
     def _gap_event(self, first: int, last: int, why: str) -> Event:
         seqs = f"seq {first}" if first == last else f"seqs {first}–{last}"
         return Event(NOT_MEASURED, first, f"{seqs} not measured ({why})", self._path_id, last)
+
+    def reserve(self, n: int) -> None:
+        """Make room for ``n`` slots of the current path at once (a big batch is coming: one
+        allocation instead of a copy at every doubling)."""
+        self._grow(n)
 
     def _grow(self, n: int) -> None:
         cap = len(self._measured)

@@ -338,7 +338,8 @@ async def test_bad_samples_become_rejections_with_reasons() -> None:
         assert received[2].encoding == "text/plain"
         assert "zenoh/bytes" in reasons[3][0]
         assert received[4].items[0] == loc(4)
-        assert received[4].items[1] == Rejection(1, 5, "xyz given without ypr; give both, or T")
+        assert received[4].items[1] == Rejection(
+            1, 5, "sample 5, element 1: xyz given without ypr; give both, or T")
         assert "DELETE" in reasons[5][0]
         stats = bus.stats()
         assert (stats.samples, stats.accepted, stats.rejections) == (6, 1, 6)

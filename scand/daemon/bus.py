@@ -112,6 +112,7 @@ class Received(NamedTuple):
     t_received: float  # s, the bus clock when Zenoh handed the sample over
     key: str  # the sample's key expression
     encoding: str  # "json" or "msgpack"; the sample's Zenoh encoding when unsupported
+    sample: int = 0  # the bus's number of the sample: 1, 2, 3, … (0: not from a bus)
 
 
 class BusStats(NamedTuple):
@@ -199,6 +200,23 @@ _PLAN_DECODERS = {
 _BACKTICKS = re.compile(r"`([^`]*)`")
 
 
+def _name_sample(items: list[Item], number: int) -> list[Item]:
+    """``items`` with every rejection's reason naming its sample: ``"sample 7: …"``, and in a
+    sample of several elements ``"sample 7, element 2: …"`` (its 0-based position in the
+    array), so an event says which sample was bad even when its seq could not be read."""
+    if not any(isinstance(item, Rejection) for item in items):
+        return items
+    several = len(items) > 1
+    out: list[Item] = []
+    for item in items:
+        if isinstance(item, Rejection):
+            where = (f"sample {number}, element {item.index}" if several and item.index is not None
+                     else f"sample {number}")
+            item = msgspec.structs.replace(item, reason=f"{where}: {item.reason}")
+        out.append(item)
+    return out
+
+
 def _msgspec_reason(err: Exception) -> str:
     text = _BACKTICKS.sub(r"\1", " ".join(str(err).split()))
     return text.replace(" - at $.", " at ").replace(" - at $", "")[:300]
@@ -246,6 +264,7 @@ class Bus:
         self._depth = 0  # items admitted and not yet taken by the loop
         self._stats = dict.fromkeys(BusStats._fields, 0)
         self._last_full_log = -math.inf  # s, clock of the last "queue full" log line
+        self._numbered = 0  # toolpath samples numbered so far (the next one is this + 1)
         self._plans_pending = 0
         self._plan_handler: PlanHandler | None = None
 
@@ -377,11 +396,15 @@ class Bus:
     # ------------------------------------------------------------------ toolpath (Zenoh side)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's thread: stamp, decode, admit. Never raises into Zenoh."""
+        """Zenoh's thread: stamp, number, decode, admit. Never raises into Zenoh."""
         t_received = self._clock()
         try:
+            with self._lock:
+                self._numbered += 1
+                number = self._numbered
             items, encoding = self._decode_sample(sample)
-            self._admit(Received(items, t_received, str(sample.key_expr), encoding))
+            self._admit(Received(_name_sample(items, number), t_received,
+                                 str(sample.key_expr), encoding, number))
         except Exception:  # a bug here must not kill Zenoh's thread or spam its log
             self._log.exception("toolpath sample handling failed")
 
@@ -411,7 +434,7 @@ class Bus:
                 return
             stats = self._stats
             stats["samples"] += 1
-            sample_no = stats["samples"]
+            sample_no = received.sample or stats["samples"]
             depth = self._depth
             if depth + weight <= self._queue_size:
                 assert self._loop is not None

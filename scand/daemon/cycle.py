@@ -126,6 +126,9 @@ class Cycle:
         self._ctx: StepContext | None = None
         self._events: list[dict[str, Any]] = []  # of the tick being run, and accepted since
         self._reset_planner: Callable[[TableState], None] | None = None
+        self._reserve = 0  # samples announced by reserve() and not fed yet
+        self._cut = False  # the current path was cut (abort): its later slots are reported
+        self._cut_through = -1  # the last slot of the cut path reported so far
 
     # ------------------------------------------------------------------ arrivals
 
@@ -140,6 +143,8 @@ class Cycle:
         self.k = -1
         self.move = None
         self._ctx = None  # a step asked about on the previous path is not this path's
+        self._cut = False
+        self._apply_reserve()
         self.path_done = False
         self.stalled_for = 0
         if self._reset_planner is not None:
@@ -147,6 +152,8 @@ class Cycle:
 
     def _feed(self, items: Iterable[Location | Rejection]) -> None:
         for item in items:
+            if self._reserve:
+                self._reserve -= 1
             if isinstance(item, Rejection):
                 events = self.assembler.feed_rejection(item)
             else:
@@ -159,21 +166,36 @@ class Cycle:
             if self.maps is None and self.assembler.started:
                 self._start_path()
         self._extend_map()
+        if self._cut:
+            self._report_cut_rest()
 
     def _extend_map(self) -> None:
         """Add the path's final poses to the map: every slot up to the last measured one
         (later not-measured slots are still held and may change)."""
         if self.maps is None:
             return
-        measured = self.assembler.measured
-        if not measured.any():
+        last = self.assembler.last_measured
+        if last is None:
             return
-        last = int(np.flatnonzero(measured)[-1])
         n = len(self.maps)
         if last + 1 > n:
             self.maps.extend(self.assembler.poses[n:last + 1])
 
     # ------------------------------------------------------------------ the tick
+
+    def reserve(self, n: int) -> None:
+        """``n`` more samples are on their way (a big batch the loop feeds in slices): make
+        room for them in the path and its map now, and in those of a path that starts
+        meanwhile."""
+        self._reserve = max(0, int(n))
+        self._apply_reserve()
+
+    def _apply_reserve(self) -> None:
+        if self._reserve and self.assembler.started:
+            total = len(self.assembler) + self._reserve
+            self.assembler.reserve(total)
+            if self.maps is not None:
+                self.maps.reserve(total)
 
     def accept(self, arrivals: Iterable[Location | Rejection]) -> None:
         """Take samples now, between ticks or while the planner is being asked: they join the
@@ -200,6 +222,7 @@ class Cycle:
         :meth:`begin` asked for one). ``missed``: the deadline passed; ``error``: the planner
         raised. Either means rotate_oor for this tick."""
         self.tick += 1
+        self._report_cut_rest()
         fallback = False
         if self.move is not None:
             out = self._continue_move()
@@ -225,6 +248,12 @@ class Cycle:
         events, self._events = self._events, []
         return TickOutput(out, record, events)
 
+    def take_events(self) -> list[dict[str, Any]]:
+        """The events gathered since the last :meth:`finish` (samples accepted between
+        ticks: a path start, gaps …), now; they are then not repeated by ``finish``."""
+        events, self._events = self._events, []
+        return events
+
     def abort(self, reason: str) -> dict[str, Any] | None:
         """End the current path now, as cut (a device link failed, the daemon stops): from
         the next tick on the table brakes to rest within α_max and the arm holds (no joint
@@ -236,7 +265,24 @@ class Cycle:
         self.path_done = True
         self.move = None
         self._ctx = None
+        self._cut = True
+        self._cut_through = self.k  # the slots after it: reported with the next tick's events
         return _event(PATH_CUT, f"path cut at step {self.k}: {reason}", self.k)
+
+    def _report_cut_rest(self) -> None:
+        """The slots of a cut path after its last step, known now or arriving later, are
+        not measured: one event per stretch, counted in ``not_measured``."""
+        last = self.assembler.last_seq
+        if not self._cut or last is None or last <= self._cut_through:
+            return
+        first, self._cut_through = self._cut_through + 1, last
+        self.not_measured += last - first + 1
+        seqs = f"seq {first}" if first == last else f"seqs {first}–{last}"
+        extra = {"seq_last": last} if last > first else {}
+        if self.assembler.path_id is not None:
+            extra["path"] = self.assembler.path_id
+        self._events.append(_event("not_measured", f"{seqs} not measured (the path was cut)",
+                                   first, **extra))
 
     def step(self, arrivals: Iterable[Location | Rejection] = (),
              decide: Callable[[StepContext], StepResult] | None = None) -> TickOutput:

@@ -338,6 +338,11 @@ async def run_daemon(
         if notifier is None:
             notifier = Notifier.from_env()
             stack.callback(notifier.close)
+        # The heap is frozen once the links are up (gc.freeze, below: a full collection
+        # while the loop runs then walks only what was made since); the collection that
+        # precedes it is made here, before any link has a timeout running (it can take
+        # tenths of a second in a process with a big heap).
+        gc.collect()
         bus = Bus(config.zenoh, config.key_prefix, dt=cell.dt,
                   queue_size=config.daemon.queue_size)
         stack.push_async_callback(bus.close)
@@ -397,7 +402,7 @@ async def run_daemon(
                              table_sim, probe_sim))
         if heartbeat is not None:
             heartbeat.ready(f"running: planner {name}, Δt {cell.dt * 1e3:g} ms")
-        _freeze_heap()
+        gc.freeze()  # collected before the links opened (below): nothing to wait for now
         stack.callback(gc.unfreeze)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
@@ -420,14 +425,6 @@ async def run_daemon(
         )
         log.info("scand stopped", ticks=stats.ticks, cpu_percent=round(summary.cpu_percent, 1))
     return summary
-
-
-def _freeze_heap() -> None:
-    """Collect once, then move every object alive now (modules, the config, the links, the
-    planner's tables) out of the cyclic collector's reach (``gc.freeze``): a full collection
-    while the loop runs then walks only what was made since, a few ms instead of tens."""
-    gc.collect()
-    gc.freeze()
 
 
 def _service_status(loop: Loop) -> str:

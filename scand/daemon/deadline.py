@@ -352,7 +352,7 @@ class PlannerRunner:
         poses = None
         if n > self._handed:
             first = max(self._handed, maps.first_retained)
-            poses = np.stack([maps.location(j) for j in range(first, n)])
+            poses = maps.locations(first, n)
             if first > self._handed:  # released before it was handed over: hold the first
                 poses = np.concatenate([np.repeat(poses[:1], first - self._handed, axis=0),
                                         poses])

@@ -38,8 +38,13 @@ One tick, at its deadline:
 
 Arrivals. Samples are taken into the cycle (:meth:`Cycle.accept`: the path and its map) as
 they arrive, not once a tick: the bus calls the loop's listener for each sample, and while
-the clock holds the thread before a deadline it polls the bus. A location put on Zenoh is so
-in the planner's window within a fraction of a millisecond, whatever the tick's phase.
+the clock holds the thread before a deadline, or the loop waits for the planner, it polls
+the bus. A location put on Zenoh is so in the planner's window within a fraction of a
+millisecond, whatever the tick's phase. Each intake feeds the cycle for at most
+``_POLL_FEED_S``, 16 items at a time; the rest waits in the loop's backlog and is fed with the
+time left in the tick (step 5 comes after it). A sample of 100 000 locations is so taken in
+over a few hundred ticks instead of holding the loop for seconds; the backlog takes more from
+the bus only while it is short (``_BACKLOG_MAX``), so the bus's bound still bounds memory.
 
 Stopping (``stop`` set): the path is cut, the table brakes to rest within α_max (one tick at
 a time, on schedule), the last record goes out, then the arm holds, the table stops and the
@@ -54,7 +59,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -96,6 +101,9 @@ _REOPEN_MIN_S = 0.1  # s, first wait before reopening a failed serial link
 _REOPEN_MAX_S = 2.0  # s, longest wait between reopen attempts
 _SETTLE_S = 0.5  # s, longest wait for the last commands' answers when the loop ends
 _VIRTUAL_BATCH = 32  # columns a prefetch batch computes on a virtual clock
+_FEED_CHUNK = 16  # items fed into the cycle at a time (~0.25 ms for 16 locations)
+_POLL_FEED_S = 5e-4  # s, longest a poll (or the tick's own intake) feeds the cycle
+_BACKLOG_MAX = 4096  # items taken from the bus ahead of the cycle; more wait in the bus
 _SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
 
 
@@ -393,6 +401,8 @@ class Loop:
         self._pending: tuple[Commands, dict[str, Any]] | None = None  # for the next tick
         self._inflight: _Issue | None = None  # issued, its record not yet published
         self._path_maps: object = None  # the cycle's map of the path being run
+        self._path_id: str | None = None  # the id of the path being run
+        self._probe_missing = 0  # pulses sent but not registered since the probe's ARM
         self._paths = 0  # paths started
         self._armed = False  # the probe is armed for the current path
         self._path_open = False  # a path is running (not done, not cut)
@@ -404,6 +414,10 @@ class Loop:
         self._last_late_report = -math.inf
         self._late_report: tuple[float, int, float] | None = None  # to publish this tick
         self._column_s = 5e-4  # s, running estimate of one prefetched column's cost
+        self._backlog: deque[Any] = deque()  # items taken from the bus, not yet fed
+        # s, longest one intake feeds the cycle; unbounded on a virtual clock, so that what
+        # is fed when does not depend on the machine's speed
+        self._feed_budget_s = math.inf if isinstance(self.clock, VirtualClock) else _POLL_FEED_S
         self._log = structlog.get_logger("scand.daemon.loop")
         set_listener = getattr(bus, "set_listener", None)
         if set_listener is not None:
@@ -462,7 +476,9 @@ class Loop:
         if self._stopping and self.cycle.table.omega == 0.0 and self.cycle.move is None:
             self._final = True
         elif not self._stopping:
-            await self._prefetch(due + self.dt - self.options.prefetch_reserve_s)
+            until = due + self.dt - self.options.prefetch_reserve_s
+            await self._digest(until)
+            await self._prefetch(until)
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
         if self.heartbeat is not None:
@@ -538,7 +554,10 @@ class Loop:
         c = issue.commands
         sent.issued_s = self.clock.now()
         try:
-            await table.setpoint(c.tick, c.theta, c.omega, c.alpha)
+            # velocity feed-forward only: the α from this tick on is planned after the
+            # setpoint goes out, and the one that led here, extrapolated by the drive until
+            # the next setpoint, speeds the table up when setpoints stop coming
+            await table.setpoint(c.tick, c.theta, c.omega, 0.0)
             sent.ok = True
             issue.theta_measured = (await table.encoder()).theta_rad
         except (LinkError, ValueError) as exc:
@@ -564,11 +583,17 @@ class Loop:
         assert c.pulse_seq is not None
         sent.issued_s = self.clock.now()
         try:
-            await probe.pulse(c.pulse_seq, c.tick)
+            result = await probe.pulse(c.pulse_seq, c.tick)
         except (LinkError, ValueError) as exc:
             self._lane_failed("probe", sent, exc)
             return
         sent.ok = True
+        if result.missing > self._probe_missing:  # this pulse did not register
+            lost, self._probe_missing = result.missing - self._probe_missing, result.missing
+            self.stats.pulses_lost += lost
+            self.publish_event({"kind": "not_measured", "seq": c.pulse_seq, "reason": (
+                f"the probe did not register the pulse ({result.count} registered of "
+                f"{result.sent} sent since ARM)")})
         self._lane_ok("probe")
 
     def _lane_failed(self, name: str, sent: _Sent, exc: Exception) -> None:
@@ -714,17 +739,51 @@ class Loop:
     # ------------------------------------------------------------------ planning
 
     def _accept_arrivals(self) -> None:
-        """Take the samples that arrived into the cycle now (the bus's listener, the clock's
-        poll). While stopping, they are refused with an event (no path runs any more)."""
-        received = self.bus.drain()
-        if not received:
-            return
-        items = [item for r in received for item in r.items]
-        if self._stopping:
-            self._refuse(items)
-            return
-        self.cycle.accept(items)
-        self._track_path_start()
+        """Take the samples that arrived into the cycle now, for at most ``_POLL_FEED_S``
+        (the bus's listener, the clock's poll, the wait for the planner): see
+        :meth:`_feed`."""
+        self._take_from_bus()
+        if self._backlog:
+            self._feed(self._feed_budget_s)
+
+    def _take_from_bus(self) -> None:
+        """Move what the bus holds into the loop's backlog, unless the backlog is long
+        already (then the samples wait in the bus, whose bound is what admits them)."""
+        if len(self._backlog) < _BACKLOG_MAX:
+            for received in self.bus.drain():
+                self._backlog.extend(received.items)
+                if len(received.items) > _BACKLOG_MAX:  # a big batch: make room at once
+                    self.cycle.reserve(len(self._backlog))
+
+    def _feed(self, budget_s: float) -> None:
+        """Feed the backlog into the cycle, ``_FEED_CHUNK`` items at a time, until it is
+        empty or ``budget_s`` (s, real time) is spent: a sample of 100 000 locations is so
+        taken in over many turns of the loop, never holding it for seconds. While stopping,
+        the items are refused with an event (no path runs any more)."""
+        backlog = self._backlog
+        t0 = time.perf_counter()
+        while backlog:
+            items = [backlog.popleft() for _ in range(min(_FEED_CHUNK, len(backlog)))]
+            if self._stopping:
+                self._refuse(items)
+            else:
+                self.cycle.accept(items)
+                self._track_path_start()
+            if time.perf_counter() - t0 >= budget_s:
+                return
+
+    async def _digest(self, until: float) -> None:
+        """Feed the backlog with the time left before ``until`` (s, loop clock), a turn of
+        the event loop between two slices; all of it on a virtual clock (the same on every
+        run)."""
+        while True:
+            self._take_from_bus()
+            if not self._backlog:
+                return
+            if self.clock.now() + _POLL_FEED_S > until:
+                return
+            self._feed(self._feed_budget_s)
+            await asyncio.sleep(0)
 
     def _refuse(self, items: list[Any]) -> None:
         """Report locations that arrived while scand stops: not run, not measured."""
@@ -770,12 +829,9 @@ class Loop:
     async def _plan(self) -> None:
         """drain → begin → ask → finish: the next tick's commands; this tick's events."""
         cycle = self.cycle
-        received = self.bus.drain()
-        items = [item for r in received for item in r.items]
-        if self._stopping:
-            self._refuse(items)
-            items = []
-        ctx = cycle.begin(items)
+        self._take_from_bus()
+        self._feed(self._feed_budget_s)
+        ctx = cycle.begin(())
         self._track_path_start()
         cut_off = False
         if ctx is None:
@@ -811,6 +867,8 @@ class Loop:
         self._path_maps = maps
         self._paths += 1
         self._path_open = True
+        self._drop_pending_pulse()
+        self._path_id = self.cycle.assembler.path_id
         robot = self.links.robot
         if robot is not None and self.up["robot"] and (actual := robot.actual_q()) is not None:
             self.cycle.q_cmd = np.array(actual.q_rad, dtype=float)  # where the arm stands
@@ -827,16 +885,37 @@ class Loop:
                     await probe.disarm()
                 await probe.arm(path_id, expected)
                 self._armed = True
+                self._probe_missing = 0
             except LinkError as exc:
                 self.link_events.put("probe", "failed", f"ARM {path_id}: {exc}")
 
         self._control_job("probe", arm)
+
+    def _drop_pending_pulse(self) -> None:
+        """A new path replaced the one whose next location was about to be measured: its
+        pulse is not fired (the probe is re-armed for the new path first, and would count it
+        there), and the location is reported not measured. The table's and the arm's
+        commands go out as planned (the motion stays continuous)."""
+        if self._pending is None or self._pending[0].pulse_seq is None:
+            return
+        commands, record = self._pending
+        seq = commands.pulse_seq
+        self._pending = (replace(commands, pulse_seq=None), {**record, "seq": None})
+        self.stats.pulses_lost += 1
+        event: dict[str, Any] = {"kind": "not_measured", "seq": seq,
+                                 "reason": "its path was replaced by a new one before it was "
+                                           "measured"}
+        if self._path_id is not None:
+            event["path"] = self._path_id
+        self.publish_event(event)
 
     def _path_ended(self, cut: dict[str, Any] | None) -> None:
         """The path is done or cut: report the cut, hold the arm, disarm the probe."""
         self._path_open = False
         self.last_path_end = "done" if cut is None else "cut"
         if cut is not None:
+            for event in self.cycle.take_events():  # what led up to the cut goes out first
+                self.publish_event(event)
             self.publish_event(cut)
             robot = self.links.robot
             if robot is not None and self.up["robot"]:

@@ -77,7 +77,8 @@ MAX_LINE = MAX_BODY + 6
 """Longest line in bytes: '$', body, '*XX', an optional '\\r', '\\n'."""
 
 _DOLLAR, _LF = 0x24, 0x0A
-_LINE_RE = re.compile(rb"^([\x20-\x7e]+)\*([0-9A-Fa-f]{2})$")
+# body: 1 … MAX_BODY printable ASCII characters except '$' (0x24) and '*' (0x2A); then *XX
+_LINE_RE = re.compile(rb"^([\x20-\x23\x25-\x29\x2b-\x7e]{1,%d})\*([0-9A-Fa-f]{2})$" % MAX_BODY)
 _INT_RE = re.compile(r"^-?[0-9]{1,16}$")
 
 

@@ -3,8 +3,9 @@
 It counts the pulses it registers since ARM and answers every request of
 :mod:`scand.links.probe_wire`. Fault injection: :meth:`ProbeSimulator.drop_next`
 (the next pulses are acked but not registered, as when the probe misses a trigger
-edge: the ack's count shows it), :meth:`ProbeSimulator.corrupt_next_checksum`, and
-the shared ``send_garbage`` / ``set_silent`` of
+edge: the ack's count shows it; :attr:`~ProbeSimulator.missed` lists their seqs),
+:meth:`ProbeSimulator.corrupt_next_checksum`, and the shared ``send_garbage`` /
+``set_silent`` / ``set_unplugged`` / ``hang_up`` of
 :class:`~scand.links.sim.pty.SimulatedDevice`.
 
 A request line with a bad checksum is answered ``ERR CHECKSUM ?``; one it cannot
@@ -36,13 +37,15 @@ class ProbeSimulator(SimulatedDevice):
         self.count = 0  # pulses registered since ARM
         self.last_seq = -1  # seq of the last registered pulse, -1 before any
         self.fired: list[tuple[int, int]] = []  # (seq, tick) of every pulse fired since ARM
+        self.missed: list[int] = []  # seqs of the pulses fired but not registered since ARM
         self._drops = 0  # pulses still to miss
         self._corrupt_next = False
 
     # ------------------------------------------------------------ fault injection
 
     def drop_next(self, n: int = 1) -> None:
-        """The next ``n`` pulses are fired and acked but not registered (not counted)."""
+        """The next ``n`` pulses are fired and acked but not registered (not counted; their
+        seqs go to :attr:`missed`). An ``ARM`` cancels the drops still pending."""
         if n < 0:
             raise ValueError(f"n must be ≥ 0, got {n}")
         self._drops += n
@@ -73,7 +76,7 @@ class ProbeSimulator(SimulatedDevice):
             case wire.Arm(path_id, expected):
                 self.armed, self.path_id, self.expected = True, path_id, expected
                 self.count, self.last_seq, self._drops = 0, -1, 0
-                self.fired = []
+                self.fired, self.missed = [], []
                 return wire.Ok()
             case wire.Pulse(seq, tick):
                 if not self.armed:
@@ -81,6 +84,7 @@ class ProbeSimulator(SimulatedDevice):
                 self.fired.append((seq, tick))
                 if self._drops:
                     self._drops -= 1
+                    self.missed.append(seq)
                 else:
                     self.count += 1
                     self.last_seq = seq

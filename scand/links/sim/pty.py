@@ -6,7 +6,8 @@ a real tty that pyserial opens like any serial port, and the simulator plays the
 device on the master descriptor. :class:`SimulatedDevice` is the base of the
 simulators: it serves itself on a pty (:meth:`~SimulatedDevice.open_pty`) or on
 ``socket://127.0.0.1:PORT`` (:meth:`~SimulatedDevice.serve_tcp`), one peer at a
-time, and carries the fault injection every device shares (garbage, silence).
+time, and carries the fault injection every device shares (garbage, silence, a pulled
+cable, a hang-up).
 
 A subclass implements :meth:`~SimulatedDevice.data_received` and answers with
 :meth:`~SimulatedDevice.send`. Everything runs on the asyncio loop that opened it.
@@ -139,6 +140,15 @@ class _TcpEndpoint:
         if self._writer is not None and not self._writer.is_closing():
             self._writer.write(data)
 
+    def hang_up(self) -> bool:
+        """Close the connection of the current peer (it sees EOF); the listener stays, so
+        the peer may connect again. False when no peer is connected."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return False
+        writer.close()
+        return True
+
     async def aclose(self) -> None:
         """Stop listening and hang up on the peer; its serving task ends on the EOF."""
         if self._server is not None:
@@ -157,7 +167,11 @@ class SimulatedDevice:
 
     Fault injection shared by every device: :meth:`send_garbage` writes raw bytes to
     the peer now; :meth:`set_silent` makes the device swallow requests without
-    answering (a dead controller on a live cable).
+    answering (a dead controller on a live cable: it still acts on what it reads);
+    :meth:`set_unplugged` loses every byte both ways (a pulled cable: the device
+    neither hears nor answers, and acts on nothing); :meth:`hang_up` ends the
+    connection (on TCP the peer sees EOF and may connect again; a pty is closed for
+    good, as a device that vanished).
     """
 
     def __init__(self) -> None:
@@ -165,6 +179,8 @@ class SimulatedDevice:
         self._tcp: _TcpEndpoint | None = None
         self._timers: set[asyncio.TimerHandle] = set()  # delayed sends not yet done
         self.silent = False  # True: requests are read and ignored, nothing is answered
+        self.unplugged = False  # True: every byte is lost, both ways (a pulled cable)
+        self.hang_ups = 0  # connections ended by hang_up()
         self.bytes_in = 0  # bytes received from the peer
         self.bytes_out = 0  # bytes sent to the peer, garbage included
 
@@ -188,6 +204,24 @@ class SimulatedDevice:
     def set_silent(self, silent: bool = True) -> None:
         """True: read requests and answer nothing, until set back to False."""
         self.silent = silent
+
+    def set_unplugged(self, unplugged: bool = True) -> None:
+        """True: the cable is pulled — bytes from the peer are lost before the device reads
+        them and bytes to it are lost too (replies, garbage), until set back to False.
+        Unlike :meth:`set_silent`, the device does not act on requests meanwhile."""
+        self.unplugged = unplugged
+
+    def hang_up(self) -> None:
+        """End the connection now. On TCP (:meth:`serve_tcp`) the current peer sees EOF
+        and the listener stays up, so the peer can connect again (a serial-over-TCP
+        server restarting); on a pty, the pty is closed for good (the port's reads fail
+        with EIO, a reopen finds no device). Counted in :attr:`hang_ups`."""
+        self.hang_ups += 1
+        if self._tcp is not None:
+            self._tcp.hang_up()
+        if self._pty is not None:
+            self._pty.close()
+            self._pty = None
 
     def send(self, data: bytes) -> None:
         """Send one reply (unless silent)."""
@@ -230,10 +264,14 @@ class SimulatedDevice:
             self._tcp = None
 
     def _receive(self, data: bytes) -> None:
+        if self.unplugged:
+            return  # lost on the pulled cable
         self.bytes_in += len(data)
         self.data_received(data)
 
     def _write(self, data: bytes) -> None:
+        if self.unplugged:
+            return
         self.bytes_out += len(data)
         if self._pty is not None:
             self._pty.write(data)

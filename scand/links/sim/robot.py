@@ -19,6 +19,9 @@ It models the arm the way the hardware behaves as seen from scand:
 Fault injection for tests: :meth:`RobotSimulator.drop_connections`,
 :meth:`~RobotSimulator.set_silent`, :meth:`~RobotSimulator.set_ack_delay`,
 :meth:`~RobotSimulator.refuse_connections`, :meth:`~RobotSimulator.inject_raw`.
+What it was told is kept for the tests: :attr:`~RobotSimulator.targets` (every target's
+tick and whether it was accepted, with its arrival time) and
+:attr:`~RobotSimulator.hold_reasons` (the reason of every ``hold``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,9 @@ import asyncio
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import structlog
 
@@ -36,9 +41,18 @@ from scand.links import robot_wire as wire
 from scand.links.errors import ProtocolError
 from scand.links.recorder import FlightRecorder
 
-__all__ = ["RobotSimulator"]
+__all__ = ["ReceivedTarget", "RobotSimulator"]
 
 _READ_CHUNK = 65536  # bytes per read
+_KEPT = 10_000  # targets and hold reasons remembered
+
+
+class ReceivedTarget(NamedTuple):
+    """One target the simulator received."""
+
+    t_s: float  # s, the simulator's clock when it arrived
+    tick: int  # the target's tick
+    accepted: bool  # acked ok (False: rejected)
 
 
 class _Conn:
@@ -115,6 +129,8 @@ class RobotSimulator:
         self._silent = False
         self._ack_delay_s = 0.0
         self._refusing = False
+        self.targets: deque[ReceivedTarget] = deque(maxlen=_KEPT)  # in arrival order
+        self.hold_reasons: deque[str] = deque(maxlen=_KEPT)  # of every hold message
         self.counts = {  # messages handled, by kind, since creation
             "connections": 0, "hellos": 0, "targets": 0, "rejected": 0, "holds": 0,
             "heartbeats": 0,
@@ -327,6 +343,7 @@ class RobotSimulator:
             self._target_msg(conn, msg)
         elif isinstance(msg, wire.Hold):
             self.counts["holds"] += 1
+            self.hold_reasons.append(msg.reason)
             self._hold()
             self._send(conn, wire.State(q=self._q_deg(), holding=True))
         else:  # Heartbeat
@@ -365,6 +382,7 @@ class RobotSimulator:
             self.last_at_s = msg.at
         else:
             self.counts["rejected"] += 1
+        self.targets.append(ReceivedTarget(self._clock(), msg.tick, q is not None))
         if self._ack_delay_s > 0.0:
             loop = asyncio.get_running_loop()
             timer = loop.call_later(self._ack_delay_s, self._ack, conn, msg.tick, reason, q)

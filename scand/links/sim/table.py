@@ -24,23 +24,26 @@ then holds that angle. A new setpoint resumes tracking.
 (:class:`~scand.links.sim.pty.SimulatedDevice`), answers every request of
 :mod:`scand.links.table_wire`, quantises the encoder like a real one (default 2²⁰
 counts per turn) and injects faults: :meth:`~TableSimulator.corrupt_next_checksum`,
+:meth:`~TableSimulator.corrupt_checksums` (every reply, until turned off),
 :meth:`~TableSimulator.split_next_frame`, :meth:`~TableSimulator.truncate_next_frame`,
-:meth:`~TableSimulator.set_fault`, and the shared ``send_garbage`` / ``set_silent``.
+:meth:`~TableSimulator.set_fault`, and the shared ``send_garbage`` / ``set_silent`` /
+``set_unplugged`` / ``hang_up``. What it was told is kept for the tests:
+:attr:`~TableSimulator.setpoints` (every setpoint it accepted, with its arrival time).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from scand.links import table_wire as wire
 from scand.links.sim.pty import SimulatedDevice
 from scand.links.table_wire import Cmd, NakCode, TableFlags
 
-__all__ = ["TableModel", "TableSimulator"]
+__all__ = ["Setpoint", "TableModel", "TableSimulator"]
 
 Mode = Literal["hold", "track", "stop"]
 
@@ -48,6 +51,17 @@ T_V = 0.05  # s, time constant of the speed loop
 K_P = 1.0 / (4.0 * T_V)  # 1/s, position gain: critically damped with T_V
 STEP_S = 1e-3  # s, integration sub-step
 MOVING_RAD_S = 1e-6  # rad/s, speed above which the table counts as moving
+SETPOINTS_KEPT = 10_000  # setpoints remembered by TableSimulator.setpoints
+
+
+class Setpoint(NamedTuple):
+    """One setpoint the simulator accepted (interface units, as on the wire)."""
+
+    t_s: float  # s, the simulator's clock when it arrived
+    tick: int  # the daemon tick it is for
+    theta_deg: float  # deg, the commanded angle
+    omega_deg_s: float  # deg/s, the speed feed-forward
+    alpha_deg_s2: float  # deg/s², the acceleration feed-forward
 
 
 def _clip(x: float, limit: float) -> float:
@@ -213,8 +227,11 @@ class TableSimulator(SimulatedDevice):
         self.requests: Counter[int] = Counter()  # good frames received, by command byte
         # the last setpoint accepted: tick, θ deg, ω deg/s, α deg/s²
         self.last_setpoint: tuple[int, float, float, float] | None = None
+        # every setpoint accepted (the last SETPOINTS_KEPT), in arrival order
+        self.setpoints: deque[Setpoint] = deque(maxlen=SETPOINTS_KEPT)
         self.fault = False  # the drive is in fault (setpoints refused)
         self._corrupt_next = False
+        self._corrupt_all = False
         self._split_next = False
         self._truncate_next = False
 
@@ -223,6 +240,11 @@ class TableSimulator(SimulatedDevice):
     def corrupt_next_checksum(self) -> None:
         """The next reply goes out with a wrong CRC."""
         self._corrupt_next = True
+
+    def corrupt_checksums(self, on: bool = True) -> None:
+        """While on, every reply goes out with a wrong CRC (a noisy line: the link drops
+        each one and its request times out); the requests are still acted on."""
+        self._corrupt_all = on
 
     def split_next_frame(self) -> None:
         """The next reply goes out in two pieces, 5 ms apart (the link must join them)."""
@@ -289,6 +311,7 @@ class TableSimulator(SimulatedDevice):
         if self.fault:
             return self._nak(Cmd.SETPOINT, NakCode.FAULT)
         self.last_setpoint = (tick, theta, omega, alpha)
+        self.setpoints.append(Setpoint(self.clock(), tick, theta, omega, alpha))
         self.model.setpoint(
             self.clock(), math.radians(theta), math.radians(omega), math.radians(alpha)
         )
@@ -301,7 +324,7 @@ class TableSimulator(SimulatedDevice):
     def _reply(self, cmd: int, seq: int, payload: bytes) -> None:
         body = wire.frame_body(cmd, seq, payload)
         crc = wire.crc16(body)
-        if self._corrupt_next:
+        if self._corrupt_next or self._corrupt_all:
             self._corrupt_next = False
             crc ^= 0x0101
         data = bytes((wire.SOF,)) + wire.stuff(body + crc.to_bytes(2, "big"))
