@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         configure_logging(config.daemon.log_format, level="error")  # the summary tells
         return asyncio.run(_demo(config, args.pattern or DEFAULT_PATTERN,
                                  args.steps or DEFAULT_STEPS, args.picture or DEFAULT_PICTURE))
-    configure_logging(config.daemon.log_format)
+    configure_logging(config.daemon.log_format, background=True)  # the loop never waits on it
     return asyncio.run(_daemon(config))
 
 

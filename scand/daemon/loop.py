@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import time
 from collections import deque
@@ -359,6 +360,42 @@ class _Lane:
 # ---------------------------------------------------------------------------- the loop
 
 
+class _Collector:
+    """Python's cyclic garbage collector, run by the loop in its spare time instead of at
+    whatever allocation crosses a threshold (a full collection can take 10+ ms: a late
+    tick). ``take_over`` disables the automatic collector (if it was on); after each tick's
+    work :meth:`spare_time` collects the young generations when they are due (well under a
+    millisecond), and the whole heap only while no path runs, or at the latest every
+    ``FULL_EVERY_S`` (one slow tick in that while: cyclic garbage never piles up)."""
+
+    FULL_EVERY_S = 600.0  # s, longest between two full collections, path or not
+
+    def __init__(self) -> None:
+        self._last_full = time.monotonic()
+
+    @classmethod
+    def take_over(cls) -> _Collector | None:
+        if not gc.isenabled():  # someone else runs it (or nobody): leave it alone
+            return None
+        gc.disable()
+        return cls()
+
+    def spare_time(self, idle: bool) -> None:
+        g0, g1, g2 = gc.get_threshold()
+        c0, c1, c2 = gc.get_count()
+        now = time.monotonic()
+        if c2 >= g2 and (idle or now - self._last_full >= self.FULL_EVERY_S):
+            gc.collect(2)
+            self._last_full = now
+        elif c1 >= g1:
+            gc.collect(1)
+        elif c0 >= g0:
+            gc.collect(0)
+
+    def give_back(self) -> None:
+        gc.enable()
+
+
 def _probe_path_id(path: str | None, n: int) -> str:
     """A probe ``ARM`` path id (1–32 of ``A-Z a-z 0-9 _ . : -``) for path number ``n``."""
     if path and len(path) <= 32 and set(path) <= _PROBE_ID_CHARS:
@@ -419,6 +456,7 @@ class Loop:
         # is fed when does not depend on the machine's speed
         self._feed_budget_s = math.inf if isinstance(self.clock, VirtualClock) else _POLL_FEED_S
         self._log = structlog.get_logger("scand.daemon.loop")
+        self._collector: _Collector | None = None  # the cyclic GC, run by the loop (run())
         set_listener = getattr(bus, "set_listener", None)
         if set_listener is not None:
             set_listener(self._accept_arrivals)
@@ -433,6 +471,7 @@ class Loop:
     async def run(self, stop: asyncio.Event) -> LoopStats:
         """Tick until ``stop`` is set and the table is at rest; then hold, stop, disarm."""
         due: float | None = self.clock.now()
+        self._collector = _Collector.take_over()
         try:
             while due is not None:
                 await self.clock.wait_until(due, self._accept_arrivals)
@@ -441,6 +480,9 @@ class Loop:
             set_listener = getattr(self.bus, "set_listener", None)
             if set_listener is not None:
                 set_listener(None)
+            if self._collector is not None:
+                self._collector.give_back()
+                self._collector = None
             await self._shutdown()
         return self.stats
 
@@ -479,6 +521,8 @@ class Loop:
             until = due + self.dt - self.options.prefetch_reserve_s
             await self._digest(until)
             await self._prefetch(until)
+        if self._collector is not None:
+            self._collector.spare_time(idle=self.cycle.path_done)
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
         if self.heartbeat is not None:

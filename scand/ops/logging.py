@@ -15,8 +15,11 @@ record. Logs go to stderr: stdout stays free for a command's own output.
 
 from __future__ import annotations
 
+import atexit
+import collections
 import logging
 import sys
+import threading
 from typing import Any, Literal, TextIO
 
 import msgspec
@@ -60,13 +63,19 @@ def _logger_name(logger: Any, _method: str, event_dict: dict[str, Any]) -> dict[
 
 
 def configure_logging(log_format: LogFormat = "auto", *, level: str | int = "info",
-                      stream: TextIO | None = None) -> Literal["json", "console"]:
+                      stream: TextIO | None = None,
+                      background: bool = False) -> Literal["json", "console"]:
     """Configure structlog for the whole process; return the format chosen.
 
     ``level``: the least level written (``"debug"``, ``"info"``, ``"warning"`` …);
     ``stream``: where lines go (default: ``sys.stderr``, looked up at every line).
+    ``background``: lines are handed to a writer thread (:class:`BackgroundWriter`), so
+    a slow reader of the stream (a pipe, journald) never holds up the caller: the daemon's
+    loop logs without ever waiting on the write.
     """
     out: TextIO = stream if stream is not None else _Stderr()  # type: ignore[assignment]
+    if background:
+        out = BackgroundWriter(out)  # type: ignore[assignment]
     fmt = resolve_format(log_format, out)
     min_level = logging.getLevelName(level.upper()) if isinstance(level, str) else level
     if not isinstance(min_level, int):
@@ -91,6 +100,64 @@ def configure_logging(log_format: LogFormat = "auto", *, level: str | int = "inf
         cache_logger_on_first_use=False,
     )
     return fmt
+
+
+class BackgroundWriter:
+    """A text stream whose writes are queued and written by one daemon thread.
+
+    At most ``max_lines`` pieces wait; beyond that they are dropped and counted, and a line
+    saying how many were dropped is written once the queue has room again (the caller is
+    never held up, and memory stays bounded). :meth:`flush` waits (at most ``timeout_s``)
+    until everything queued is written, then flushes the stream; it is registered to run at
+    exit.
+    """
+
+    def __init__(self, stream: TextIO, max_lines: int = 10_000, timeout_s: float = 2.0) -> None:
+        self._stream = stream
+        self._max = max_lines
+        self._timeout_s = timeout_s
+        self._cond = threading.Condition()
+        self._pending: collections.deque[str] = collections.deque()
+        self._busy = False
+        self._dropped = 0
+        self._thread = threading.Thread(target=self._run, name="scand-log", daemon=True)
+        self._thread.start()
+        atexit.register(self.flush)
+
+    def write(self, text: str) -> int:
+        with self._cond:
+            if len(self._pending) >= self._max:
+                self._dropped += 1
+            else:
+                self._pending.append(text)
+                self._cond.notify()
+        return len(text)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending:
+                    self._busy = False
+                    self._cond.notify_all()
+                    self._cond.wait()
+                self._busy = True
+                batch, self._pending = self._pending, collections.deque()
+                dropped, self._dropped = self._dropped, 0
+            try:
+                if dropped:
+                    self._stream.write(f"scand: {dropped} log lines dropped (the log stream was "
+                                       "too slow)\n")
+                self._stream.write("".join(batch))
+                self._stream.flush()
+            except (OSError, ValueError):  # the stream is gone (closed at exit): nothing to do
+                pass
+
+    def flush(self) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: not self._pending and not self._busy, self._timeout_s)
+
+    def isatty(self) -> bool:
+        return bool(getattr(self._stream, "isatty", lambda: False)())
 
 
 class _Stderr:
