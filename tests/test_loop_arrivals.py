@@ -301,3 +301,53 @@ async def test_drain_sees_an_admitted_sample_without_a_turn_of_the_event_loop() 
         assert woken == 1  # … and comes once it turns
         pub.undeclare()
         bus.set_listener(None)
+
+
+class Blocking:
+    """A planner whose every step blocks until the test sets ``release`` (then clears it)."""
+
+    name: ClassVar[str] = "blocking"
+    description: ClassVar[str] = "test planner blocked at every step until released"
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+
+    def reset(self, state: TableState) -> None:
+        pass
+
+    def step(self, ctx: StepContext) -> StepResult:
+        assert self.release.wait(WAIT_S), "never released"
+        self.release.clear()
+        return rotate_out_of_range(ctx)
+
+
+async def test_a_paths_first_step_has_the_longer_budget() -> None:
+    cell = _cell()
+    planner = Blocking()
+    runner = PlannerRunner(planner, 0.005, first_budget_s=WAIT_S, name="blocking")
+    ctx = _context(cell)
+
+    def release_after(n: int) -> Callable[[], None]:
+        polls = 0
+
+        def poll() -> None:  # polls come at least 1 ms apart: n polls ≥ n ms of waiting
+            nonlocal polls
+            polls += 1
+            if polls == n:
+                planner.release.set()
+        return poll
+
+    try:
+        first = await runner.ask(ctx, release_after(20))  # 20 ms: over 5 ms, within first
+        assert not first.missed
+        assert first.answer is not None
+        second = await runner.ask(ctx, release_after(20))  # the same wait, now a miss
+        assert second.missed
+        planner.release.set()
+        assert await runner.idle(WAIT_S)
+        runner.reset(TableState(0.0, 0.0))  # a new path: the longer budget again
+        third = await runner.ask(ctx, release_after(20))
+        assert not third.missed
+    finally:
+        planner.release.set()
+        assert runner.close(WAIT_S)

@@ -84,6 +84,11 @@ __all__ = ["DaemonSummary", "Running", "StartFindings", "plan_handler", "run_dae
 #: pure Python holds the GIL for at most this long before the loop thread gets it back.
 SWITCH_INTERVAL_S = 5e-4
 
+#: Share of Δt a path's first planner step may take (its planner builds its tables then):
+#: the commands it gives go out at the next deadline all the same; only the tick's spare
+#: time shrinks.
+FIRST_STEP_FRACTION = 0.8
+
 _START_REST_S = 5.0  # s, longest wait for a table found moving at start to come to rest
 
 
@@ -371,7 +376,7 @@ async def run_daemon(
         if (actual := robot.actual_q()) is not None:
             cycle.q_cmd = np.array(actual.q_rad, dtype=float)
         budget_s = config.daemon.deadline_fraction * cell.dt if planner_deadline else None
-        runner = PlannerRunner(planner, budget_s,
+        runner = PlannerRunner(planner, budget_s, first_budget_s=FIRST_STEP_FRACTION * cell.dt,
                                cutoff_after=(config.daemon.cutoff_after if cutoff_after is None
                                              else cutoff_after), name=name)
         stack.callback(runner.close)

@@ -192,7 +192,7 @@ class PlannerRunner:
 
     def __init__(self, planner: Planner, budget_s: float | None, *,
                  cutoff_after: int = DEFAULT_CUTOFF_AFTER, name: str | None = None,
-                 isolate_maps: bool = True) -> None:
+                 isolate_maps: bool = True, first_budget_s: float | None = None) -> None:
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0.0):
             raise ValueError(f"budget_s must be a finite number > 0 s, got {budget_s!r}")
         if cutoff_after < 0:
@@ -201,6 +201,11 @@ class PlannerRunner:
         # s, the time one step may take; None: no deadline, every answer is waited for (a
         # replay on a virtual clock, where the same inputs must give the same commands)
         self.budget_s = None if budget_s is None else float(budget_s)
+        # s, the budget of a path's first step (its planner builds its tables then: e.g.
+        # ray_shooting's whole cost-to-go); at least budget_s
+        self.first_budget_s = (None if self.budget_s is None else
+                               max(self.budget_s, float(first_budget_s or 0.0)))
+        self._first = True  # the next step asked is a path's first
         self.cutoff_after = cutoff_after
         self.name = name or str(getattr(planner, "name", type(planner).__name__))
         self.isolate_maps = isolate_maps
@@ -267,6 +272,7 @@ class PlannerRunner:
         """A new path starts with the table at ``state``: the planner is asked again (after a
         cut-off) and its ``reset`` runs in the worker thread before its next step."""
         self._source = None  # the next ask starts a new mirror
+        self._first = True
         self.consecutive_misses = 0
         if self.cut_off:
             self.cut_off = False
@@ -302,11 +308,13 @@ class PlannerRunner:
         fut = self._worker.submit(self._step_job, job_ctx, gen)
         self._last = self._last_step = fut
         self.asked += 1
-        if self.budget_s is None:
+        budget_s = self.first_budget_s if self._first else self.budget_s
+        self._first = False
+        if budget_s is None:
             concurrent.futures.wait([fut])
-        elif not _wait(fut, self.budget_s, poll):
+        elif not _wait(fut, budget_s, poll):
             fut.add_done_callback(self._late)
-            return self._missed(ctx, f"no answer within {self.budget_s * 1e3:.1f} ms")
+            return self._missed(ctx, f"no answer within {budget_s * 1e3:.1f} ms")
         if (exc := fut.exception()) is not None:
             self.errors += 1
             self.consecutive_misses = 0
