@@ -559,7 +559,11 @@ class MapCache:
             return
         self._first = j
         cap = self._M.shape[0]
-        if self._first - self._base > cap // 2:
+        released = self._first - self._base
+        # compact once half of either buffer is released: the poses (sized for every known
+        # location) or the values (sized to the computed columns: a path known far ahead
+        # would otherwise keep every released column's values)
+        if released > cap // 2 or released > max(64, self._f.shape[1] // 2):
             self._alloc(cap)
 
     def _slots(self, j0: int, j1: int) -> slice:

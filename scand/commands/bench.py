@@ -12,6 +12,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "scand.bench.maps",
     "scand.bench.plan",
     "scand.bench.loop",
+    "scand.bench.soak",
 )
 
 

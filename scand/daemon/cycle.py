@@ -110,7 +110,7 @@ class Cycle:
         self.cell = cell
         self.planner_name = planner_name
         self.stall_ticks = stall_ticks
-        self.assembler = PathAssembler(dt=cell.dt)
+        self.assembler = PathAssembler(dt=cell.dt, keep_finished=0)  # nobody takes them
         self.maps: MapCache | None = None
         self.k = -1  # the step whose location was measured last (-1: none yet)
         self.table = initial
