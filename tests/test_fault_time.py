@@ -1,0 +1,205 @@
+"""Time faults through the real daemon: planners that raise, answer NaN or too much, or sleep
+for ten ticks; the process stalled by a CPU hog; the wall clock stepped.
+
+Each run is the real daemon (``run_daemon`` with the three simulators over a pseudo-terminal
+and loopback TCP, a Zenoh generator on loopback) on a 50-location hold path. For each case:
+the loop goes on, falls back tick by tick (one fallback tick per bad tick, nothing else),
+every command stays inside ω_max and α_max, and every location is measured or reported not
+measured. No fixed sleeps decide anything: a slow planner is held by an event the test sets
+once the loop has reported the ticks it expects.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any, ClassVar
+
+import pytest
+from test_daemon import STEPS, Scan, done, hold_path, limits_ok, make_config, publish
+
+from scand.daemon.demo import start_pose
+from scand.patterns import generate
+from scand.planning.fallback import rotate_out_of_range
+from scand.planning.interface import StepContext, StepResult, TableState
+
+pytestmark = pytest.mark.fault
+
+HOLD_Q0 = generate("hold", steps=1, yaw=40.0)
+#: s, the CPU hog's stall: under the table link's 0.2 s timeout (a longer stall is a link
+#: failure: the path is cut, as in tests/test_fault_links.py)
+HOG_S = 0.15
+WAIT_S = 20.0  # s, longest a held planner may wait for the test
+
+
+class Faulty:
+    """rotate_oor, but every fifth step answers ``bad(ctx)`` (or raises what it raises)."""
+
+    name: ClassVar[str] = "faulty"
+    description: ClassVar[str] = "a test planner with bad answers"
+
+    def __init__(self, bad: Any) -> None:
+        self.bad = bad
+        self.calls = 0
+        self.bad_calls = 0
+
+    def reset(self, state: TableState) -> None:
+        pass
+
+    def step(self, ctx: StepContext) -> StepResult:
+        self.calls += 1
+        if self.calls % 5 == 0:
+            self.bad_calls += 1
+            return self.bad(ctx)
+        return rotate_out_of_range(ctx)
+
+
+def _raise(ctx: StepContext) -> StepResult:
+    raise RuntimeError("planner bug")
+
+
+def _nan(ctx: StepContext) -> StepResult:
+    return StepResult(math.nan)
+
+
+def _too_much(ctx: StepContext) -> StepResult:
+    return StepResult(ctx.cell.alpha_max * 3.0)
+
+
+async def _scan_with(planner: Any, scan: Scan | None = None) -> tuple[Scan, Any]:
+    scan = scan or Scan(make_config(), stop_when=done)
+    path = hold_path("time", scan.cell.dt)
+    summary = await scan.run(lambda g: publish(g, path), planner=planner,
+                             robot_q0_rad=start_pose(scan.cell, HOLD_Q0))
+    return scan, summary
+
+
+@pytest.mark.parametrize(("bad", "why"), [
+    (_raise, "raised RuntimeError: planner bug"),
+    (_nan, "not finite"),
+    (_too_much, "exceeds alpha_max"),
+], ids=["raises", "nan", "beyond_alpha_max"])
+async def test_a_bad_answer_is_one_fallback_tick_and_the_commands_stay_in_limits(
+        bad: Any, why: str) -> None:
+    planner = Faulty(bad)
+    scan, summary = await _scan_with(planner)
+    records = scan.trace.records
+    fallbacks = [r for r in records if r["fallback"]]
+    assert planner.bad_calls >= 3
+    assert len(fallbacks) == planner.bad_calls  # one fallback tick per bad answer, no more
+    assert not any(r["missed"] for r in records)
+    events = [e for e in scan.trace.events if e["kind"] == "fallback"]
+    assert len(events) == planner.bad_calls
+    assert all(why in e["reason"] and "rotate_oor for this tick" in e["reason"]
+               for e in events), events
+    limits_ok(scan.cell, records)
+    assert summary.path_done
+    assert summary.measured + summary.not_measured == STEPS
+
+
+class Sleeper:
+    """rotate_oor whose tenth step blocks until the test releases it."""
+
+    name: ClassVar[str] = "sleeper"
+    description: ClassVar[str] = "a test planner that sleeps once"
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.release = threading.Event()
+        self.blocked = threading.Event()
+
+    def reset(self, state: TableState) -> None:
+        pass
+
+    def step(self, ctx: StepContext) -> StepResult:
+        self.calls += 1
+        if self.calls == 10:
+            self.blocked.set()
+            assert self.release.wait(WAIT_S), "the test never released the planner"
+        return rotate_out_of_range(ctx)
+
+
+async def test_a_planner_asleep_for_ten_ticks_gives_ten_fallback_ticks() -> None:
+    planner = Sleeper()
+    scan = Scan(make_config(), stop_when=done)
+    missed: list[int] = []
+
+    def count(kind: str, payload: dict[str, Any]) -> None:
+        running = scan.running
+        if kind != "state" or running is None or missed:
+            return
+        runner = running.runner
+        if runner.misses == 10:  # ten ticks' worth of sleep: wake it, and let it finish
+            missed.append(payload["tick"])
+            planner.release.set()
+            deadline = time.monotonic() + WAIT_S
+            while runner.busy and time.monotonic() < deadline:
+                time.sleep(1e-4)
+
+    scan.hooks.append(count)
+    try:
+        _, summary = await _scan_with(planner, scan)
+    finally:
+        planner.release.set()
+    records = scan.trace.records
+    missed_ticks = [r["tick"] for r in records if r["missed"]]
+    assert len(missed_ticks) == 10
+    assert missed_ticks == list(range(missed_ticks[0], missed_ticks[0] + 10))  # in a row
+    assert [r["tick"] for r in records if r["fallback"]] == missed_ticks  # one each, no more
+    assert summary.loop["misses"] == 10
+    assert summary.cut_offs == 0  # 10 < cutoff_after
+    limits_ok(scan.cell, records)
+    assert summary.path_done
+    assert summary.measured + summary.not_measured == STEPS
+
+
+async def test_a_cpu_hog_stalls_the_loop_which_skips_reports_and_goes_on() -> None:
+    scan = Scan(make_config(), stop_when=done)
+    hogged: list[float] = []
+
+    def hog() -> None:  # pure Python: holds the interpreter for HOG_S in one stretch
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < HOG_S:
+            sum(range(2000))
+        hogged.append(time.perf_counter() - t0)
+
+    def start_hog(kind: str, payload: dict[str, Any]) -> None:
+        if kind == "state" and payload["seq"] == 10 and not hogged:
+            hogged.append(0.0)
+            hog()  # in the loop's own thread: the process stalls for HOG_S
+
+    scan.hooks.append(start_hog)
+    _, summary = await _scan_with(Faulty(rotate_out_of_range), scan)
+    assert hogged[-1] >= HOG_S
+    late = [e for e in scan.trace.events if e["kind"] == "late"]
+    assert late, "the stall was not reported"
+    assert any(e["skipped"] >= 2 for e in late), late  # 0.15 s at 25 Hz: 2–3 deadlines
+    assert summary.loop["skipped"] >= 2
+    records = scan.trace.records
+    ticks = [r["tick"] for r in records]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # no tick lost, no burst
+    limits_ok(scan.cell, records)
+    assert summary.path_done
+    assert summary.measured + summary.not_measured == STEPS
+
+
+async def test_a_stepped_wall_clock_does_not_move_the_loop(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    scan = Scan(make_config(), stop_when=done)
+    real_time = time.time
+    stepped: list[float] = []
+
+    def step_clock(kind: str, payload: dict[str, Any]) -> None:
+        if kind == "state" and payload["seq"] == 10 and not stepped:
+            stepped.append(3600.0)  # the wall clock jumps an hour ahead (NTP, an operator)
+            monkeypatch.setattr(time, "time", lambda: real_time() + 3600.0)
+
+    scan.hooks.append(step_clock)
+    _, summary = await _scan_with(Faulty(rotate_out_of_range), scan)
+    assert stepped
+    assert summary.loop["skipped"] == 0  # the loop runs on a monotonic clock
+    assert not any(e["kind"] == "late" and e["skipped"] for e in scan.trace.events)
+    limits_ok(scan.cell, scan.trace.records)
+    assert summary.path_done
+    assert summary.measured + summary.not_measured == STEPS
