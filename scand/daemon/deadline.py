@@ -66,6 +66,9 @@ KEEP_BEHIND = 8
 
 _COMPUTE_SAMPLES = 10_000  # planner compute times kept (a ring)
 
+HANDOVER_MAX = 4096
+"""Locations handed to the planner's mirror at one ask, at most."""
+
 POLL_S = 1e-3
 """s, longest wait for the planner's answer between two calls of the caller's ``poll``."""
 
@@ -358,13 +361,20 @@ class PlannerRunner:
             self._gen += 1
         n = len(maps)
         poses = None
-        if n > self._handed:
+        # at most HANDOVER_MAX new locations an ask: a batch of 100 000 reaches the mirror
+        # over a few ticks instead of one long copy (the planner sees the path as not
+        # complete meanwhile)
+        end = min(n, max(self._handed, maps.first_retained) + HANDOVER_MAX)
+        if end > self._handed:
             first = max(self._handed, maps.first_retained)
-            poses = maps.locations(first, n)
+            poses = maps.locations(first, end)
             if first > self._handed:  # released before it was handed over: hold the first
                 poses = np.concatenate([np.repeat(poses[:1], first - self._handed, axis=0),
                                         poses])
-            self._handed = n
+            self._handed = end
+        if self._handed < n and ctx.path_complete:
+            ctx = dataclasses.replace(ctx, path_complete=False)
+        n = self._handed
         # the loop's computed columns from the last handed one (or the next step) on, as far
         # as they run on without a gap (columns behind the step are left to the mirror)
         j0 = min(n, max(self._cols_handed, maps.first_retained, ctx.k + 1))

@@ -365,10 +365,13 @@ class _Collector:
     whatever allocation crosses a threshold (a full collection can take 10+ ms: a late
     tick). ``take_over`` disables the automatic collector (if it was on); after each tick's
     work :meth:`spare_time` collects the young generations when they are due (well under a
-    millisecond), and the whole heap only while no path runs, or at the latest every
-    ``FULL_EVERY_S`` (one slow tick in that while: cyclic garbage never piles up)."""
+    millisecond), and the whole heap while no path runs but not more often than every
+    ``IDLE_FULL_EVERY_S``, and at the latest every ``FULL_EVERY_S`` (one slow tick in that
+    while: cyclic garbage never piles up). A full collection walks every object made since
+    the heap was frozen: tens of ms, hundreds just after a batch of 100 000 locations."""
 
     FULL_EVERY_S = 600.0  # s, longest between two full collections, path or not
+    IDLE_FULL_EVERY_S = 60.0  # s, least between two full collections while idle
 
     def __init__(self) -> None:
         self._last_full = time.monotonic()
@@ -384,7 +387,9 @@ class _Collector:
         g0, g1, g2 = gc.get_threshold()
         c0, c1, c2 = gc.get_count()
         now = time.monotonic()
-        if c2 >= g2 and (idle or now - self._last_full >= self.FULL_EVERY_S):
+        since = now - self._last_full
+        if c2 >= g2 and (since >= self.FULL_EVERY_S
+                         or (idle and since >= self.IDLE_FULL_EVERY_S)):
             gc.collect(2)
             self._last_full = now
         elif c1 >= g1:
@@ -522,7 +527,7 @@ class Loop:
             await self._digest(until)
             await self._prefetch(until)
         if self._collector is not None:
-            self._collector.spare_time(idle=self.cycle.path_done)
+            self._collector.spare_time(idle=self.cycle.path_done and not self._backlog)
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
         if self.heartbeat is not None:
