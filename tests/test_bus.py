@@ -37,6 +37,7 @@ from scand.daemon.bus import (
     PlanRequest,
     Received,
 )
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.toolpath import Event, Location, Rejection, encode_location, encode_payload
 
 PREFIX = "scand/test"
@@ -47,13 +48,6 @@ MSGPACK = "application/msgpack"
 
 
 # ------------------------------------------------------------------------ helpers
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loc(seq: int, **kw: Any) -> Location:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import math
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,6 +29,7 @@ from scand.cell import Cell
 from scand.config import Config, loads_config
 from scand.daemon.daemon import DaemonSummary, Running, run_daemon
 from scand.daemon.demo import RunTrace, ScanGenerator, client_zenoh_config, start_pose
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.patterns import generate, to_locations
 from scand.planning.fallback import rotate_out_of_range
 from scand.planning.interface import StepContext, StepResult, TableState
@@ -41,12 +41,6 @@ WAIT_S = 20.0  # s, longest any run may take before the test fails
 
 SPEC_FIELDS = {"tick", "t", "seq", "theta", "omega", "alpha", "theta_measured", "q",
                "q_measured", "planner", "fallback", "missed", "acks"}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_config(rate_hz: float = RATE_HZ) -> Config:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
@@ -36,6 +35,7 @@ from scand.config import Config, loads_config
 from scand.daemon.bus import BusStats
 from scand.daemon.daemon import DaemonSummary, Running, run_daemon
 from scand.daemon.demo import RunTrace, ScanGenerator, client_zenoh_config, start_pose
+from scand.daemon.zenoh_config import free_loopback_port as _free_port
 from scand.patterns import generate, to_locations
 from scand.planning.interface import StepContext, StepResult, TableState
 from scand.toolpath import MAX_PAYLOAD_BYTES, Location, encode_location, make_location
@@ -53,13 +53,6 @@ Payload = tuple[bytes, str | None]  # (bytes, Zenoh encoding or None)
 
 
 # ------------------------------------------------------------------------------ the set-up
-
-
-def _free_port() -> int:
-    """A free TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _config() -> Config:

@@ -21,7 +21,6 @@ import itertools
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -39,6 +38,7 @@ from scand.cell import Cell
 from scand.commands.common import EXIT_CONFIG
 from scand.config import Config, loads_config
 from scand.daemon.demo import ScanGenerator, client_zenoh_config, start_pose
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.links.sim.probe import ProbeSimulator
 from scand.links.sim.robot import RobotSimulator
 from scand.links.sim.table import TableSimulator
@@ -57,13 +57,6 @@ COUNT_DEG = 360.0 / 2**20  # deg, one count of the table simulator's encoder
 ENCODER_TOL_DEG = 1e-6  # deg, float rounding of the encoder angle on its way through
 
 # --------------------------------------------------------------------------- helpers
-
-
-def free_port() -> int:
-    """A TCP port on loopback that nobody listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def until(cond: Callable[[], Any], what: str, timeout_s: float = WAIT_S,

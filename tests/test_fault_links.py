@@ -29,7 +29,6 @@ import asyncio
 import gc
 import math
 import re
-import socket
 import threading
 import time
 from collections.abc import Awaitable, Callable, Coroutine
@@ -44,6 +43,7 @@ from scand.cell import Cell
 from scand.config import Config, TableLinkConfig, loads_config
 from scand.daemon.daemon import DaemonSummary, Running, run_daemon
 from scand.daemon.demo import RunTrace, ScanGenerator, client_zenoh_config, demo_config, start_pose
+from scand.daemon.zenoh_config import free_loopback_port as _free_port
 from scand.links.errors import LinkDown, LinkTimeout
 from scand.links.sim.probe import ProbeSimulator
 from scand.links.sim.robot import ReceivedTarget, RobotSimulator
@@ -68,12 +68,6 @@ TABLE_WATCHDOG_S = 1.0  # s, the table simulator's setpoint watchdog
 
 
 # ------------------------------------------------------------------------------ the set-up
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_config(*, table_url: str | None = None) -> Config:
@@ -1025,7 +1019,6 @@ def test_probe_pulses_lost_count_as_not_measured(probe_lost: Outcome) -> None:
     reported = {e["seq"] for e in out.events("not_measured")}
     assert set(out.probe_missed) <= reported
     assert out.summary.measured == len(out.probe_fired) - LOST_PULSES
-
 
 
 # ------------------------------------------------------------------------------ the fault API

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
@@ -41,6 +40,7 @@ from scand.daemon.daemon import DaemonSummary, Running, run_daemon
 from scand.daemon.demo import RunTrace, demo_config, start_pose
 from scand.daemon.router import RouterStats, router_config, serve_router
 from scand.daemon.zenoh_config import build_zenoh_config
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.patterns import builtin_paths, to_locations
 from scand.planning.planfile import decode_plan, verify_plan
 from scand.toolpath import Location, encode_location
@@ -70,12 +70,6 @@ CELLS = (
     CellSpec("cell-a", 20.0, "zigzag_tilted", 60, "cylindrical", 30),
     CellSpec("cell-b", 25.0, "hold", 45, "zigzag", 24),
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def client(endpoint: str) -> ZenohConfig:

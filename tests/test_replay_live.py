@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import socket
 import sys
 import threading
 import time
@@ -21,6 +20,7 @@ import zenoh
 
 from scand.cli import main
 from scand.config import ZenohConfig
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.patterns import generate, to_locations
 from scand.replay.format import (
     RecordedSample,
@@ -44,12 +44,6 @@ pytestmark = pytest.mark.usefixtures("no_leaked_tasks")
 KEY = "scand/replaytest/toolpath"
 WAIT_S = 20.0  # s, longest any step may take before the test fails
 JSON, MSGPACK = "application/json", "application/msgpack"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def stream() -> list[RecordedSample]:

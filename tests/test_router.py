@@ -12,7 +12,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,15 +34,10 @@ from scand.daemon.router import (
     serve_router,
 )
 from scand.daemon.zenoh_config import build_zenoh_config
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 
 WAIT_S = 20.0  # s, longest any step may take before the test fails
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _get(config: zenoh.Config, key: str) -> Any:

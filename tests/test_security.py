@@ -57,6 +57,7 @@ from scand.daemon.bus import Bus
 from scand.daemon.daemon import Running, plan_handler, run_daemon
 from scand.daemon.demo import ScanGenerator, start_pose
 from scand.daemon.zenoh_config import build_zenoh_config, zenoh_config_entries
+from scand.daemon.zenoh_config import free_loopback_port as free_port
 from scand.patterns import generate, to_locations
 from scand.planning import registry
 from scand.planning.interface import PlannerError
@@ -69,13 +70,6 @@ DT = 1.0 / RATE_HZ  # s
 STEPS = 25  # locations of the test paths
 WAIT_S = 20.0  # s, longest any one wait may take
 CONNECT_FAIL_MS = 500  # ms, how long a peer that must not connect tries before it gives up
-
-
-def free_port() -> int:
-    """A TCP port on loopback that nobody listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def until(cond: Callable[[], Any], what: str, timeout_s: float = WAIT_S) -> Any:

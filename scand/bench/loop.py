@@ -42,7 +42,6 @@ import math
 import os
 import random
 import resource
-import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -53,6 +52,7 @@ import msgspec
 import numpy as np
 
 from scand.bench.timing import machine_line, pin_to_one_core, write_json
+from scand.daemon.zenoh_config import free_loopback_port
 
 NAME = "loop"
 HELP = ("the daemon's loop with simulated devices and a Zenoh generator: deadline misses, "
@@ -104,18 +104,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------- measuring
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def bench_config(config: Any, rate_hz: float, planner: str) -> Any:
     """``config`` at ``rate_hz`` with ``planner``, Zenoh listening on a free loopback port."""
     from scand.daemon.demo import demo_config
 
     config = demo_config(config, rate_hz=rate_hz, planner=planner)
-    zenoh = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{_free_port()}",),
+    zenoh = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{free_loopback_port()}",),
                                     connect=())
     return msgspec.structs.replace(config, zenoh=zenoh)
 

@@ -80,7 +80,6 @@ import os
 import queue
 import random
 import re
-import socket
 import sys
 import threading
 import time
@@ -94,6 +93,7 @@ import msgspec
 import numpy as np
 
 from scand.bench.timing import machine_line, pin_to_one_core, write_json
+from scand.daemon.zenoh_config import free_loopback_port
 
 NAME = "soak"
 HELP = ("load and soak: ten Zenoh publishers at 1000 locations/s against the daemon at 100 Hz "
@@ -718,12 +718,6 @@ class _Publishers:
 # ---------------------------------------------------------------------------- load: the run
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def load_config(config: Any, *, rate_hz: float = DEFAULT_RATE_HZ,
                 planner: str = DEFAULT_PLANNER, queue_size: int | None = None) -> Any:
     """``config`` at ``rate_hz`` with ``planner`` (and ``daemon.queue_size`` when given),
@@ -731,7 +725,7 @@ def load_config(config: Any, *, rate_hz: float = DEFAULT_RATE_HZ,
     from scand.daemon.demo import demo_config
 
     config = demo_config(config, rate_hz=rate_hz, planner=planner)
-    zcfg = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{_free_port()}",),
+    zcfg = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{free_loopback_port()}",),
                                    connect=())
     daemon = config.daemon
     if queue_size is not None:

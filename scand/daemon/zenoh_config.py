@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 from collections.abc import Iterator
 from typing import Any, NamedTuple
 
@@ -49,6 +50,7 @@ __all__ = [
     "ZenohEntry",
     "build_zenoh_config",
     "check_tls_files",
+    "free_loopback_port",
     "zenoh_config_entries",
 ]
 
@@ -75,6 +77,14 @@ class ZenohEntry(NamedTuple):
     zenoh_key: str  # Zenoh config path, "scouting/multicast/enabled"
     value: Any  # plain JSON-able value (inserted as JSON, which is valid JSON5)
     scand_key: str  # the scand config key it comes from, "zenoh.multicast_scouting"
+
+
+def free_loopback_port() -> int:
+    """A TCP port nobody listens on at 127.0.0.1 right now (for the endpoints of the
+    benchmarks, the replay harness and the tests; another process may take it later)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def _tls_entries(z: ZenohConfig) -> Iterator[ZenohEntry]:

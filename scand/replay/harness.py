@@ -36,7 +36,6 @@ import asyncio
 import contextlib
 import json
 import math
-import socket
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
@@ -51,6 +50,7 @@ from scand.config import Config, default_config
 from scand.daemon.daemon import DaemonSummary, Running, run_daemon
 from scand.daemon.demo import start_pose
 from scand.daemon.loop import VirtualClock
+from scand.daemon.zenoh_config import free_loopback_port
 from scand.links import robot_wire
 from scand.links.errors import ProtocolError
 from scand.planning.interface import Planner
@@ -137,12 +137,6 @@ class DaemonReplay:
         return "".join(line + "\n" for line in self.stream)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def replay_config(config: Config | None = None, *, port: int | None = None,
                   link_timeout_s: float = LINK_TIMEOUT_S) -> Config:
     """``config`` (default: the built-in cell) for a replay: the daemon's Zenoh session
@@ -154,7 +148,7 @@ def replay_config(config: Config | None = None, *, port: int | None = None,
     turning into a link failure (and a cut path) in one run and not in the next."""
     config = config if config is not None else default_config()
     zcfg = msgspec.structs.replace(
-        config.zenoh, mode="peer", listen=(f"tcp/127.0.0.1:{port or _free_port()}",),
+        config.zenoh, mode="peer", listen=(f"tcp/127.0.0.1:{port or free_loopback_port()}",),
         connect=(), multicast_scouting=False, gossip_scouting=False)
     d = config.devices
     devices = msgspec.structs.replace(
