@@ -393,11 +393,15 @@ class DaemonConfig(_Section, kw_only=True):
     """The fixed-rate loop."""
 
     planner: str = "ray_shooting"  # active planner plugin (entry-point name)
-    deadline_fraction: float = 0.5  # 1, share of Δt a planner may use, in (0, 1)
+    deadline_fraction: float = 0.7  # 1, share of Δt a planner may use, in (0, 1)
     cutoff_after: int = 20  # ticks, consecutive misses that cut the planner off (0: never)
     stall_timeout_s: float = 1.0  # s, toolpath silence after which the table stops
     queue_size: int = 100000  # locations, bound of the incoming toolpath queue
     log_format: LogFormat = "auto"
+    # SCHED_FIFO priority of the loop thread, the planner's one below (0: normal scheduling;
+    # else 2–99); a request: refused, the daemon runs on and says so (docs/daemon.md)
+    realtime_priority: int = 0
+    cpu: int = -1  # CPU the loop and planner threads run on (-1: any)
 
 
 class RobotLinkConfig(_Section, kw_only=True):
@@ -1004,6 +1008,11 @@ def _daemon_problems(d: DaemonConfig, p: str = "daemon") -> Problems:
         yield f"{p}.cutoff_after", f"must be ≥ 0 (0: never cut off), got {d.cutoff_after}"
     yield from _positive(f"{p}.stall_timeout_s", d.stall_timeout_s, "s")
     yield from _positive(f"{p}.queue_size", d.queue_size)
+    if d.realtime_priority != 0 and not 2 <= d.realtime_priority <= 99:
+        yield (f"{p}.realtime_priority", "must be 0 (normal scheduling) or a SCHED_FIFO "
+               f"priority in 2–99 (the planner runs one below), got {d.realtime_priority}")
+    if d.cpu < -1:
+        yield f"{p}.cpu", f"must be a CPU number ≥ 0, or -1 for any CPU, got {d.cpu}"
 
 
 def _devices_problems(dev: DevicesConfig, cell: CellConfig, p: str = "devices") -> Problems:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -238,6 +239,61 @@ async def test_deadline_misses_fall_back_within_limits() -> None:
     limits_ok(scan.cell, records)
     assert summary.path_done
     assert summary.measured + summary.not_measured == STEPS
+
+
+def _fifo_permitted() -> bool:
+    from scand.daemon import realtime
+
+    box: list[bool] = []
+
+    def probe() -> None:
+        done = realtime.promote(2, -1)
+        box.append(done.priority == 2)
+        realtime.restore(done)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return box[0]
+
+
+@pytest.mark.skipif(not (hasattr(os, "SCHED_FIFO") and _fifo_permitted()),
+                    reason="SCHED_FIFO not permitted here")
+async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs() -> None:
+    cpu = max(os.sched_getaffinity(0))
+    config = make_config()
+    config = msgspec.structs.replace(config, daemon=msgspec.structs.replace(
+        config.daemon, realtime_priority=12, cpu=cpu))
+    scan = Scan(config, stop_when=done)
+    seen: dict[str, Any] = {}
+    worker_tid: list[int] = []
+    base_on_ready = scan.on_ready
+
+    def on_ready(running: Running) -> None:
+        base_on_ready(running)
+        tid = running.runner._worker._thread.native_id
+        assert tid is not None
+        worker_tid.append(tid)
+        seen["loop"] = (os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
+                        os.sched_getparam(0).sched_priority, os.sched_getaffinity(0))
+        seen["planner"] = (os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK,
+                           os.sched_getparam(tid).sched_priority, os.sched_getaffinity(tid))
+
+    scan.on_ready = on_ready  # type: ignore[method-assign]
+    allowed = os.sched_getaffinity(0)
+    path = hold_path("rt", scan.cell.dt)
+    summary = await scan.run(lambda g: publish(g, path),
+                             robot_q0_rad=start_pose(scan.cell,
+                                                     generate("hold", steps=1, yaw=40.0)))
+    assert summary.path_done
+    assert seen["loop"] == (os.SCHED_FIFO, 12, {cpu})
+    assert seen["planner"] == (os.SCHED_FIFO, 11, {cpu})
+    started = next(e for e in scan.trace.events if e.get("kind") == "started")
+    assert started["scheduling"] == (f"loop SCHED_FIFO 12 on CPU {cpu}, planner SCHED_FIFO 11 "
+                                     f"on CPU {cpu}")
+    # the test's thread (the daemon's loop) is given back as it was
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    assert os.sched_getaffinity(0) == allowed
 
 
 async def test_robot_link_dropped_mid_scan_cuts_the_path_and_goes_on() -> None:

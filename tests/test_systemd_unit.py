@@ -179,8 +179,9 @@ def test_the_unit_runs_unprivileged_and_hardened() -> None:
     assert "AF_PACKET" not in families
     assert values(SERVICE, s, "SystemCallFilter")[0] == "@system-service"
     # the optional real-time priority is there, commented out
-    assert "#CPUSchedulingPolicy=fifo" in UNIT_TEXT
-    assert not values(SERVICE, s, "CPUSchedulingPolicy")
+    assert "#LimitRTPRIO=30" in UNIT_TEXT
+    assert not values(SERVICE, s, "LimitRTPRIO")
+    assert not values(SERVICE, s, "CPUSchedulingPolicy")  # scand sets its two threads' own
 
 
 def test_every_group_of_directives_is_commented() -> None:

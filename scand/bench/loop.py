@@ -28,9 +28,15 @@ it). The loop takes samples as they arrive (the bus's listener, and the clock's 
 holds the thread before a deadline), so put → accepted is the issue's "in the planner's
 window"; "queued → accepted" is the loop's own share of it.
 
-Everything runs in one process, pinned to one core (``pin_to_one_core``; ``--no-pin`` to
-compare): the simulators, the generator, both Zenoh sessions and the planner's thread share
-that core with the loop, so the CPU figure is an upper bound for the daemon alone.
+Everything runs in one process. By default (``--pin process``) it is pinned to one CPU
+(``--cpu``, default the first it may use): the simulators, the generator, both Zenoh
+sessions and the planner's thread share that CPU with the loop, so the CPU figure is an
+upper bound for the daemon alone, under the scheduling the shipped configuration asks
+for (``--realtime-priority``, default ``DEFAULT_REALTIME_PRIORITY``: normal scheduling).
+``--pin threads`` pins only the daemon's loop and planner threads (``daemon.cpu``), with
+Zenoh's threads free on the others; with ``--realtime-priority N`` the two run under
+SCHED_FIFO (:mod:`scand.daemon.realtime`; where that is refused the figures are those of
+normal scheduling and the first line says so). ``--pin none`` pins nothing.
 """
 
 from __future__ import annotations
@@ -63,6 +69,7 @@ DEFAULT_RATE_HZ = 100.0
 DEFAULT_CPU_RATE_HZ = 10.0
 DEFAULT_CPU_SECONDS = 20.0
 DEFAULT_PATTERN = "cylindrical"
+DEFAULT_REALTIME_PRIORITY = 0  # as etc/scand.toml ships it: normal scheduling
 _STEP_MARGIN = 20  # locations beyond the ticks measured (a tick advances at most one step)
 _RING_MARGIN = 100_000  # ring room for the ticks before the path starts and after it ends
 
@@ -94,8 +101,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="when the generator puts each location: at a random phase of "
                              "its Δt slot (default: a generator with a clock of its own), or "
                              "at the demo's fixed schedule (one phase of the tick only)")
-    parser.add_argument("--no-pin", action="store_true",
-                        help="do not pin the process to one core (for comparison)")
+    parser.add_argument("--pin", choices=("process", "threads", "none"), default="process",
+                        help="process (default): the whole process on --cpu; threads: only "
+                             "the daemon's loop and planner threads (daemon.cpu), the rest of "
+                             "the process free; none: no pinning")
+    parser.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY,
+                        help="daemon.realtime_priority: SCHED_FIFO priority of the loop (the "
+                             f"planner one below; default {DEFAULT_REALTIME_PRIORITY}, as "
+                             "etc/scand.toml ships; 0: normal scheduling)")
     parser.add_argument("--config", default=None,
                         help="cell configuration (TOML); Zenoh listens on a free loopback port "
                              "whatever it says")
@@ -104,14 +117,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------- measuring
 
 
-def bench_config(config: Any, rate_hz: float, planner: str) -> Any:
-    """``config`` at ``rate_hz`` with ``planner``, Zenoh listening on a free loopback port."""
+def bench_config(config: Any, rate_hz: float, planner: str, *, cpu: int = -1,
+                 realtime_priority: int = 0) -> Any:
+    """``config`` at ``rate_hz`` with ``planner``, Zenoh listening on a free loopback port,
+    the loop and planner threads on ``cpu`` (-1: any) at SCHED_FIFO ``realtime_priority``
+    (0: normal scheduling)."""
     from scand.daemon.demo import demo_config
 
     config = demo_config(config, rate_hz=rate_hz, planner=planner)
     zenoh = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{free_loopback_port()}",),
                                     connect=())
-    return msgspec.structs.replace(config, zenoh=zenoh)
+    daemon = msgspec.structs.replace(config.daemon, cpu=cpu,
+                                     realtime_priority=realtime_priority)
+    return msgspec.structs.replace(config, zenoh=zenoh, daemon=daemon)
 
 
 def _ms(values: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
@@ -425,7 +443,8 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
     first_tick = [0]
     events: dict[str, int] = {}  # events in the window, by kind
     notes: list[str] = []  # the window's link_down and path_cut events
-    box: dict[str, Any] = {"running": None, "stamps": None, "ended": None, "timed_out": False}
+    box: dict[str, Any] = {"running": None, "stamps": None, "ended": None, "timed_out": False,
+                           "scheduling": None}
 
     def on_ready(running: Any) -> None:
         box["running"] = running
@@ -433,6 +452,8 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
         ready.set()
 
     def on_publish(kind: str, payload: dict[str, Any]) -> None:
+        if kind == "event" and payload.get("kind") == "started":
+            box["scheduling"] = payload.get("scheduling")
         running = box["running"]
         if running is None or window.end is not None:
             return
@@ -480,6 +501,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
         "pattern": pattern,
         "generator": "process" if generator_process else "inline",
         "phase": "random" if random_phase else "fixed",
+        "scheduling": box["scheduling"] or "scheduling not reported",
         "locations": len(locations),
         "ticks": delta("ticks"),
         "complete": delta("ticks") >= ticks and not box["timed_out"],
@@ -513,19 +535,22 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
 
 def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds: float,
             cpu_rate_hz: float, planner: str, pattern: str,
-            generator_process: bool = False, random_phase: bool = True) -> dict[str, Any]:
+            generator_process: bool = False, random_phase: bool = True, cpu: int = -1,
+            realtime_priority: int = 0) -> dict[str, Any]:
     """Both parts: the loop at ``rate_hz`` for ``ticks`` ticks, then the CPU part at
-    ``cpu_rate_hz`` for ``cpu_seconds`` (skipped at 0)."""
+    ``cpu_rate_hz`` for ``cpu_seconds`` (skipped at 0); the daemon's threads on ``cpu`` at
+    ``realtime_priority`` (:func:`bench_config`)."""
     from scand.config import load_config
 
     base = load_config(config_path)
     figures: dict[str, Any] = {"machine": machine_line(), "targets": TARGETS}
-    loop_cfg = bench_config(base, rate_hz, planner)
+    sched = {"cpu": cpu, "realtime_priority": realtime_priority}
+    loop_cfg = bench_config(base, rate_hz, planner, **sched)
     kw = {"pattern": pattern, "generator_process": generator_process,
           "random_phase": random_phase}
     figures["loop"] = asyncio.run(measure_run(loop_cfg, ticks=ticks, **kw))
     if cpu_seconds > 0:
-        cpu_cfg = bench_config(base, cpu_rate_hz, planner)
+        cpu_cfg = bench_config(base, cpu_rate_hz, planner, **sched)
         cpu_ticks = max(1, round(cpu_seconds * cpu_rate_hz))
         figures["cpu_run"] = asyncio.run(measure_run(cpu_cfg, ticks=cpu_ticks, **kw))
     return figures
@@ -606,16 +631,26 @@ def run(args: argparse.Namespace) -> int:
     if args.ticks < 1:
         raise SystemExit("scand: --ticks must be ≥ 1")
     configure_logging("console", level="error")  # the table tells
-    cpu = None if args.no_pin else pin_to_one_core(args.cpu)
+    cpu = None
+    threads_cpu = -1
+    if args.pin == "process":
+        cpu = pin_to_one_core(args.cpu)
+    elif args.pin == "threads" and hasattr(os, "sched_getaffinity"):
+        threads_cpu = max(os.sched_getaffinity(0)) if args.cpu is None else args.cpu
     figures = measure(args.config, ticks=args.ticks, rate_hz=args.rate,
                       cpu_seconds=args.cpu_seconds, cpu_rate_hz=args.cpu_rate,
                       planner=args.planner, pattern=args.pattern,
                       generator_process=args.generator == "process",
-                      random_phase=args.phase == "random")
+                      random_phase=args.phase == "random", cpu=threads_cpu,
+                      realtime_priority=args.realtime_priority)
     figures["cpu"] = cpu
+    figures["pin"] = args.pin
     lp = figures["loop"]
     p = lp["planner"]
-    where = "not pinned" if cpu is None else f"pinned to CPU {cpu}"
+    where = ("the process pinned to CPU {cpu}" if cpu is not None else
+             "nothing pinned" if threads_cpu < 0 else
+             f"the loop and planner threads pinned to CPU {threads_cpu}")
+    where = where.format(cpu=cpu) + f"; {lp['scheduling']}"
     print(f"scand bench loop — {figures['machine']}, {where}")
     print(f"planner {p['name']} (p = {p['lookahead']}, {p['accelerations']} accelerations, "
           f"budget {lp['budget_ms']:g} ms); pattern {lp['pattern']} with {lp['locations']} "
@@ -629,9 +664,9 @@ def run(args: argparse.Namespace) -> int:
               "when pinned), the generator in a child process free to use any core: the CPU "
               "figure counts the simulators, not the generator")
     else:
-        print("the three simulators, the generator and its Zenoh session and the planner's "
-              "thread run in this process (on the same core when pinned): the CPU figure is "
-              "an upper bound for the daemon")
+        print("the three simulators, the generator and its Zenoh session run in this process "
+              "(the simulators and the generator on the loop's thread): the CPU figure is an "
+              "upper bound for the daemon")
     rows = _rows(figures)
     widths = [max(len(r[i]) for r in rows) for i in range(3)]
     head = ("figure", "value", "target", "")

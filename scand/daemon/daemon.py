@@ -56,6 +56,7 @@ import structlog
 
 from scand.cell import Cell
 from scand.config import Config, DevicesConfig
+from scand.daemon import realtime
 from scand.daemon.bus import Bus, PlanRequest
 from scand.daemon.cycle import Cycle
 from scand.daemon.deadline import PlannerRunner
@@ -400,8 +401,22 @@ async def run_daemon(
                               status=lambda: _service_status(loop)) if notifier.enabled else None
         loop = Loop(cycle, runner, bus, links, link_events=link_events, clock=clock,
                     options=loop_options, on_publish=publish, heartbeat=heartbeat)
+        # the loop and the planner as a real-time pair (scand.daemon.realtime): Zenoh's
+        # threads, started with the bus, keep the other CPUs and the normal scheduler
+        dcfg = config.daemon
+        rt_loop = realtime.promote(dcfg.realtime_priority, dcfg.cpu)
+        stack.callback(realtime.restore, rt_loop)
+        rt_planner = runner.promote(max(0, dcfg.realtime_priority - 1), dcfg.cpu)
+        refused = rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused]
+        if refused:
+            log.warning("real-time scheduling refused: running on without it",
+                        refused="; ".join(refused))
+        scheduling = realtime.describe(rt_loop, rt_planner)
+        if refused:
+            scheduling += f" (refused: {'; '.join(refused)})"
         loop.publish_event({"kind": "started", "reason": _start_reason(
-            name, cell, devices, table, robot, probe, findings), **findings.fields()})
+            name, cell, devices, table, robot, probe, findings) + f"; {scheduling}",
+            "scheduling": scheduling, **findings.fields()})
         if on_ready is not None:
             on_ready(Running(config, cell, cycle, runner, loop, bus, links, robot_sim,
                              table_sim, probe_sim))

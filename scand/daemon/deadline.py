@@ -51,6 +51,7 @@ import numpy as np
 import structlog
 from numpy.typing import NDArray
 
+from scand.daemon import realtime
 from scand.maps import ColumnBlock, MapCache
 from scand.planning.interface import Planner, StepContext, StepResult, TableState
 
@@ -253,6 +254,17 @@ class PlannerRunner:
         """The runner's events since the last call (``cut_off``, ``planner_restored``)."""
         events, self._events = self._events, []
         return events
+
+    def promote(self, priority: int, cpu: int, timeout_s: float = 1.0) -> realtime.Promotion:
+        """Schedule the planner's thread with :func:`scand.daemon.realtime.promote` (run in
+        that thread, after the jobs queued before). Its answer, or a refusal when the thread
+        did not take the job within ``timeout_s`` (a planner still busy)."""
+        fut = self._worker.submit(realtime.promote, priority, cpu)
+        try:
+            return fut.result(timeout_s)
+        except concurrent.futures.TimeoutError:
+            return realtime.Promotion(refused=[f"the planner's thread was busy for "
+                                               f"{timeout_s:g} s: left as it was"])
 
     async def idle(self, timeout_s: float | None = None) -> bool:
         """Wait until the worker has finished every job (at most ``timeout_s``); True if so."""

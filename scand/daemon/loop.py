@@ -364,17 +364,24 @@ class _Collector:
     """Python's cyclic garbage collector, run by the loop in its spare time instead of at
     whatever allocation crosses a threshold (a full collection can take 10+ ms: a late
     tick). ``take_over`` disables the automatic collector (if it was on); after each tick's
-    work :meth:`spare_time` collects the young generations when they are due (well under a
-    millisecond), and the whole heap while no path runs but not more often than every
-    ``IDLE_FULL_EVERY_S``, and at the latest every ``FULL_EVERY_S`` (one slow tick in that
-    while: cyclic garbage never piles up). A full collection walks every object made since
-    the heap was frozen: tens of ms, hundreds just after a batch of 100 000 locations."""
+    work, before the prefetch (which takes whatever time is left), :meth:`spare_time`
+    collects the young generations when they are due and their last cost fits in the time
+    left before the next deadline (else at a later tick: a collection of the middle
+    generation takes 1–3 ms at 100 Hz; a skipped one's expected cost shrinks by a tenth at
+    every skip, so it runs within a few ticks whatever), and the whole heap while no path
+    runs but not more often than every ``IDLE_FULL_EVERY_S``, and at the latest every
+    ``FULL_EVERY_S`` whatever the time left (one slow tick in that while: cyclic garbage
+    never piles up). A full collection walks every object made since the heap was frozen:
+    tens of ms, hundreds just after a batch of 100 000 locations."""
 
     FULL_EVERY_S = 600.0  # s, longest between two full collections, path or not
     IDLE_FULL_EVERY_S = 60.0  # s, least between two full collections while idle
 
     def __init__(self) -> None:
         self._last_full = time.monotonic()
+        # s, the last cost of a collection of generation 0 and of 1 (up to it), guessed
+        # high until measured
+        self._cost_s = [1e-3, 3e-3]
 
     @classmethod
     def take_over(cls) -> _Collector | None:
@@ -383,7 +390,9 @@ class _Collector:
         gc.disable()
         return cls()
 
-    def spare_time(self, idle: bool) -> None:
+    def spare_time(self, idle: bool, left_s: float = math.inf) -> None:
+        """Collect what is due (see the class docstring); ``left_s``: s until the next
+        deadline less its reserve."""
         g0, g1, g2 = gc.get_threshold()
         c0, c1, c2 = gc.get_count()
         now = time.monotonic()
@@ -392,10 +401,17 @@ class _Collector:
                          or (idle and since >= self.IDLE_FULL_EVERY_S)):
             gc.collect(2)
             self._last_full = now
-        elif c1 >= g1:
-            gc.collect(1)
-        elif c0 >= g0:
-            gc.collect(0)
+            return
+        gen = 1 if c1 >= g1 else 0 if c0 >= g0 else None
+        if gen is None:
+            return
+        if left_s < self._cost_s[gen]:
+            # a cost inflated once (a stall of the machine) shrinks at every skip: what is
+            # due runs within a few ticks whatever
+            self._cost_s[gen] *= 0.9
+            return
+        gc.collect(gen)
+        self._cost_s[gen] = time.monotonic() - now
 
     def give_back(self) -> None:
         gc.enable()
@@ -525,9 +541,12 @@ class Loop:
         elif not self._stopping:
             until = due + self.dt - self.options.prefetch_reserve_s
             await self._digest(until)
+            if self._collector is not None:  # before the prefetch, which takes what is left
+                self._collector.spare_time(idle=self.cycle.path_done and not self._backlog,
+                                           left_s=until - self.clock.now())
             await self._prefetch(until)
-        if self._collector is not None:
-            self._collector.spare_time(idle=self.cycle.path_done and not self._backlog)
+        elif self._collector is not None:
+            self._collector.spare_time(idle=False, left_s=due + self.dt - self.clock.now())
         self._prev_work_s = self.clock.now() - start
         self.stats.work_s.append(self._prev_work_s)
         if self.heartbeat is not None:
