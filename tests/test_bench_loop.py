@@ -5,11 +5,15 @@ sane (not how fast anything is: the timings are the benchmark's business)."""
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
+from pathlib import Path
 
 import pytest
 
 from scand.bench import loop as bench_loop
+from scand.cli import main
 from scand.commands.bench import register
 from scand.config import load_config
 from scand.patterns import generate
@@ -81,3 +85,25 @@ def test_bench_loop_is_registered() -> None:
     assert (args.ticks, args.cpu_seconds, args.rate, args.cpu_rate) == (2000, 5.0, 100.0, 10.0)
     assert args.planner == "ray_shooting"
     assert (args.pin, args.realtime_priority) == ("process", bench_loop.DEFAULT_REALTIME_PRIORITY)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"),
+                    reason="the stall witness needs Linux affinity calls")
+def test_the_benchmark_counts_outliers_with_the_stalls_the_witness_saw(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "loop.json"
+    assert main(["bench", "loop", "--ticks", "40", "--rate", "50", "--cpu-seconds", "0",
+                 "--pin", "none", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "machine stalls of over 2 ms seen by the witness" in printed
+    figures = json.loads(out.read_text())
+    loop = figures["loop"]
+    stalls = loop["stalls"]
+    assert stalls["n"] >= 0
+    assert stalls["max_ms"] >= 0.0
+    assert stalls["total_ms"] >= stalls["max_ms"]
+    for what, counted in (("miss", loop["misses"]), ("late", loop["late"])):
+        assert 0 <= stalls[what]["in_stalls"] <= stalls[what]["n"] <= counted, what
+    assert 0 <= stalls["spread"]["in_stalls"] <= stalls["spread"]["n"]
+    assert "outliers" not in loop  # the raw intervals stay out of the JSON
+    assert figures["witness"]["cpus"]

@@ -18,6 +18,13 @@ is ``ticks`` ticks long. The figures are read from the loop's own :class:`LoopSt
 jitter and command-spread rings, its counters) and the planner runner's counters; the CPU
 share is ``time.process_time()`` (and ``getrusage``) over wall time across the window.
 
+Machine stalls: a stall witness (:mod:`scand.bench.witness`; ``--no-witness`` to leave it
+out) runs one tiny process per CPU at SCHED_FIFO 90 where permitted, noting every stretch of
+more than about 2 ms in which that CPU ran nothing of it: the machine's own stalls (a virtual CPU
+the host did not run, or a CPU busy elsewhere), which stop every thread on that CPU. Each
+late tick, each tick whose commands spread over more than 1 ms and each miss is counted with
+how many of them overlap such a stall.
+
 Zenoh latency: the generator stamps each put (``time.monotonic``, the bus's clock); the
 daemon's side is observed through :func:`run_daemon`'s ``on_ready`` hook, with the running
 parts left as they are but for three thin wrappers on instance attributes: the bus's
@@ -109,6 +116,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="daemon.realtime_priority: SCHED_FIFO priority of the loop (the "
                              f"planner one below; default {DEFAULT_REALTIME_PRIORITY}, as "
                              "etc/scand.toml ships; 0: normal scheduling)")
+    parser.add_argument("--no-witness", dest="witness", action="store_false",
+                        help="do not run the stall witness (scand.bench.witness: one tiny "
+                             "process per CPU noting when the machine ran nothing of it)")
     parser.add_argument("--config", default=None,
                         help="cell configuration (TOML); Zenoh listens on a free loopback port "
                              "whatever it says")
@@ -388,6 +398,53 @@ def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
     return stamps
 
 
+def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
+    """Wrap the loop's ``_account_lateness`` and ``_publish_record`` and the runner's
+    ``_missed`` (instance attributes, the classes untouched) to note when each late tick,
+    each tick whose commands spread over more than the target, and each miss happened:
+    ``(t0, t1)`` intervals (s, ``time.perf_counter``: CLOCK_MONOTONIC on Linux, as the
+    stall witness's) in which whatever made it must have happened."""
+    loop, runner = running.loop, running.runner
+    dt, late_after = loop.dt, loop.options.late_after_s
+    spread_max = TARGETS["spread_max_ms"] * 1e-3
+    out: dict[str, list[tuple[float, float]]] = {"late": [], "spread": [], "miss": []}
+    account, publish, missed = loop._account_lateness, loop._publish_record, runner._missed
+
+    def noted_lateness(start: float, due: float) -> float:
+        if start - due > late_after:  # the previous tick's work, or this wake-up
+            out["late"].append((due - dt, start))
+        return account(start, due)
+
+    def noted_record(issue: Any, nxt: Any) -> None:
+        issued = [v.issued_s for v in issue.sent.values()
+                  if v is not None and v.issued_s is not None]
+        if len(issued) > 1 and max(issued) - min(issued) > spread_max:
+            out["spread"].append((min(issued), max(issued)))
+        publish(issue, nxt)
+
+    def noted_miss(ctx: Any, why: str) -> Any:
+        now = time.perf_counter()
+        budget = runner.budget_s or 0.0
+        out["miss"].append((now - (dt if "still computing" in why else budget), now))
+        return missed(ctx, why)
+
+    loop._account_lateness = noted_lateness
+    loop._publish_record = noted_record
+    runner._missed = noted_miss
+    return out
+
+
+def _attribute(intervals: Sequence[tuple[float, float]], stalls: Sequence[Any],
+               t0: float, t1: float) -> dict[str, int]:
+    """Of ``intervals`` inside the window [``t0``, ``t1``]: how many, and how many overlap a
+    stall the witness saw."""
+    from scand.bench.witness import overlapping
+
+    inside = [(a, b) for a, b in intervals if t0 <= b <= t1]
+    return {"n": len(inside),
+            "in_stalls": sum(1 for a, b in inside if overlapping(stalls, a, b))}
+
+
 def _latencies(sent: dict[int, float], stamps: dict[str, dict[int, float]], t0: float,
                t1: float) -> dict[str, Any]:
     """put → received / queued / accepted (ms) of the locations put in ``[t0, t1]``."""
@@ -444,11 +501,12 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
     events: dict[str, int] = {}  # events in the window, by kind
     notes: list[str] = []  # the window's link_down and path_cut events
     box: dict[str, Any] = {"running": None, "stamps": None, "ended": None, "timed_out": False,
-                           "scheduling": None}
+                           "scheduling": None, "outliers": None}
 
     def on_ready(running: Any) -> None:
         box["running"] = running
         box["stamps"] = _hook_arrivals(running)
+        box["outliers"] = _hook_outliers(running)
         ready.set()
 
     def on_publish(kind: str, payload: dict[str, Any]) -> None:
@@ -530,16 +588,20 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
                 else delta("steal"),
                 "percent": 100.0 * delta("cpu") / wall if wall > 0 else math.nan},
         "zenoh_ms": _latencies(sent, box["stamps"], start["mono"], end["mono"]),
+        "window_s": (start["wall"], end["wall"]),  # perf_counter
+        "outliers": box["outliers"],  # attributed to the witness's stalls by measure()
     }
 
 
 def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds: float,
             cpu_rate_hz: float, planner: str, pattern: str,
             generator_process: bool = False, random_phase: bool = True, cpu: int = -1,
-            realtime_priority: int = 0) -> dict[str, Any]:
+            realtime_priority: int = 0, witness: Any = None) -> dict[str, Any]:
     """Both parts: the loop at ``rate_hz`` for ``ticks`` ticks, then the CPU part at
     ``cpu_rate_hz`` for ``cpu_seconds`` (skipped at 0); the daemon's threads on ``cpu`` at
-    ``realtime_priority`` (:func:`bench_config`)."""
+    ``realtime_priority`` (:func:`bench_config`). ``witness``: a started
+    :class:`~scand.bench.witness.StallWitness`, stopped here; each part's late ticks, wide
+    spreads and misses are then counted with how many fell in a machine stall it saw."""
     from scand.config import load_config
 
     base = load_config(config_path)
@@ -553,6 +615,24 @@ def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds:
         cpu_cfg = bench_config(base, cpu_rate_hz, planner, **sched)
         cpu_ticks = max(1, round(cpu_seconds * cpu_rate_hz))
         figures["cpu_run"] = asyncio.run(measure_run(cpu_cfg, ticks=cpu_ticks, **kw))
+    if witness is not None:
+        stalls = witness.stop()
+        figures["witness"] = {"fifo": witness.fifo, "cpus": witness.cpus}
+        for key in ("loop", "cpu_run"):
+            part = figures.get(key)
+            if part is None:
+                continue
+            t0, t1 = part["window_s"]
+            seen = [st for st in stalls if t0 <= st.t <= t1]
+            part["stalls"] = {
+                "n": len(seen),
+                "max_ms": max((st.duration_s for st in seen), default=0.0) * 1e3,
+                "total_ms": sum(st.duration_s for st in seen) * 1e3,
+                **{what: _attribute(iv, stalls, t0, t1)
+                   for what, iv in (part.pop("outliers") or {}).items()}}
+    for key in ("loop", "cpu_run"):
+        if key in figures:
+            figures[key].pop("outliers", None)
     return figures
 
 
@@ -574,18 +654,29 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     hz = f"{lp['rate_hz']:g} Hz"
     j, s = lp["jitter_ms"], lp["spread_ms"]
     pj = lp["planner_step_ms"]
+    st = lp.get("stalls")
+
+    def seen(what: str) -> str:
+        if st is None:
+            return ""
+        a = st[what]
+        return f" ({a['in_stalls']} of {a['n']} in machine stalls)"
+
     rows = [
         (f"deadline misses ({hz}; {lp['busy_misses']} of them: an earlier step still running)",
-         f"{lp['misses']} of {lp['planner_asked'] + lp['busy_misses']} asks", "0",
+         f"{lp['misses']} of {lp['planner_asked'] + lp['busy_misses']} asks{seen('miss')}",
+         "0",
          _verdict(lp["misses"] <= t["misses"])),
         (f"late ticks (> 1 ms) / skipped deadlines ({hz})",
-         f"{lp['late']} / {lp['skipped']}", "0 / 0",
+         f"{lp['late']} / {lp['skipped']}{seen('late')}", "0 / 0",
          _verdict(lp["late"] == 0 and lp["skipped"] == 0)),
         (f"tick start jitter p50 / p99 / max ({hz}, {j['n']} ticks)",
          f"{_f(j['p50'])} / {_f(j['p99'])} / {_f(j['max'])} ms", "p99 < 1 ms",
          _verdict(j["p99"] is not None and j["p99"] < t["jitter_p99_ms"])),
         (f"command spread p50 / p99 / max ({hz}, {s['n']} ticks with ≥ 2 commands)",
-         f"{_f(s['p50'])} / {_f(s['p99'])} / {_f(s['max'])} ms", "within 1 ms",
+         f"{_f(s['p50'])} / {_f(s['p99'])} / {_f(s['max'])} ms"
+         + ("" if st is None else f"; {st['spread']['n']} over 1 ms, "
+            f"{st['spread']['in_stalls']} of them in machine stalls"), "within 1 ms",
          _verdict(s["max"] is not None and s["max"] <= t["spread_max_ms"])),
         (f"planner step p50 / p99 / max ({hz}, {pj['n']} steps)",
          f"{_f(pj['p50'])} / {_f(pj['p99'])} / {_f(pj['max'])} ms",
@@ -594,6 +685,16 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
          f"{_f(lp['work_ms']['p50'])} / {_f(lp['work_ms']['p99'])} / "
          f"{_f(lp['work_ms']['max'])} ms", "", ""),
     ]
+    if st is not None:
+        from scand.bench.witness import GAP_S, SLEEP_S
+
+        w = figures["witness"]
+        rows.append((f"machine stalls of over {(GAP_S - SLEEP_S) * 1e3:g} ms seen by the "
+                     f"witness ({hz} part; "
+                     f"{'SCHED_FIFO 90' if w['fifo'] else 'normal scheduling'}, CPUs "
+                     f"{', '.join(map(str, w['cpus']))})",
+                     f"{st['n']}, max {st['max_ms']:.1f} ms, {st['total_ms']:.0f} ms in all",
+                     "", ""))
     parts = [lp] + ([figures["cpu_run"]] if "cpu_run" in figures else [])
     for part in parts:
         z, phz = part["zenoh_ms"], f"{part['rate_hz']:g} Hz"
@@ -631,18 +732,30 @@ def run(args: argparse.Namespace) -> int:
     if args.ticks < 1:
         raise SystemExit("scand: --ticks must be ≥ 1")
     configure_logging("console", level="error")  # the table tells
+    witness = None
+    if args.witness:
+        from scand.bench.witness import StallWitness
+
+        witness = StallWitness()  # every CPU this process may use, before any pinning
+        witness.start()
+        if not witness.running:  # no affinity calls here: nothing to witness with
+            witness = None
     cpu = None
     threads_cpu = -1
     if args.pin == "process":
         cpu = pin_to_one_core(args.cpu)
     elif args.pin == "threads" and hasattr(os, "sched_getaffinity"):
         threads_cpu = max(os.sched_getaffinity(0)) if args.cpu is None else args.cpu
-    figures = measure(args.config, ticks=args.ticks, rate_hz=args.rate,
-                      cpu_seconds=args.cpu_seconds, cpu_rate_hz=args.cpu_rate,
-                      planner=args.planner, pattern=args.pattern,
-                      generator_process=args.generator == "process",
-                      random_phase=args.phase == "random", cpu=threads_cpu,
-                      realtime_priority=args.realtime_priority)
+    try:
+        figures = measure(args.config, ticks=args.ticks, rate_hz=args.rate,
+                          cpu_seconds=args.cpu_seconds, cpu_rate_hz=args.cpu_rate,
+                          planner=args.planner, pattern=args.pattern,
+                          generator_process=args.generator == "process",
+                          random_phase=args.phase == "random", cpu=threads_cpu,
+                          realtime_priority=args.realtime_priority, witness=witness)
+    finally:
+        if witness is not None and witness.running:  # measure() failed before stopping it
+            witness.stop()
     figures["cpu"] = cpu
     figures["pin"] = args.pin
     lp = figures["loop"]
