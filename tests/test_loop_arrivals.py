@@ -144,6 +144,38 @@ async def test_the_planner_finds_the_coming_columns_computed() -> None:
     assert cycle.measured == 60
 
 
+async def _steps_computing(ask_prefetch: int) -> list[int]:
+    """Grid cells the planner's mirror computed in each step of a path whose locations
+    arrive one a tick, each just before the tick (after the last prefetch)."""
+    cell = _cell()
+    planner = ColumnReader()
+    runner = PlannerRunner(planner, 1.0, name="reader")
+    cycle = Cycle(cell, "reader")
+    cycle.bind_planner(runner)  # type: ignore[arg-type]
+    loop = Loop(cycle, runner, ListeningBus(), Links(), clock=VirtualClock(0.0),
+                options=LoopOptions(ask_prefetch=ask_prefetch))
+    locations = to_locations(generate("hold", steps=24, yaw=40.0), path_id="p1", dt=cell.dt)
+    try:
+        cycle.accept(locations[:3])
+        due = 0.0
+        for location in locations[3:]:
+            cycle.accept([location])
+            await loop.tick(due)
+            due += cell.dt
+    finally:
+        await loop._shutdown()
+        assert runner.close(WAIT_S)
+    return planner.computed
+
+
+async def test_columns_that_arrived_since_the_last_prefetch_are_computed_before_the_ask() -> None:
+    with_it = await _steps_computing(ask_prefetch=4)
+    without = await _steps_computing(ask_prefetch=0)
+    assert len(with_it) >= 15
+    assert with_it == [0] * len(with_it)  # every column ready when the step reads it
+    assert sum(c > 0 for c in without) >= 10  # else the newest one is computed in the step
+
+
 async def test_far_columns_wait_for_a_whole_batch() -> None:
     cell = _cell()
     runner = PlannerRunner(ColumnReader(), 1.0)

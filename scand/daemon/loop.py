@@ -196,6 +196,10 @@ class LoopOptions:
     prefetch_batch: int = 8  # columns beyond those are computed once this many are missing
     prefetch_slice_s: float = 1e-3  # longest batch of columns between two event-loop turns
     prefetch_reserve_s: float = 2e-3  # no batch is started closer than this to a deadline
+    # columns at most computed just before the planner is asked: the first missing ones
+    # within prefetch_urgent of the step (locations that arrived since the last prefetch),
+    # so that the step reads them instead of computing them in its budget; 0: none
+    ask_prefetch: int = 4
 
 
 def percentile(values: Iterable[float], q: float) -> float | None:
@@ -894,6 +898,26 @@ class Loop:
                 self._column_s = max(1e-5, 0.7 * self._column_s + 0.3 * per)
             await asyncio.sleep(0)  # link answers and arrivals between two batches
 
+    def _prefetch_for_ask(self) -> None:
+        """Compute, before the ask, up to ``ask_prefetch`` columns the planner's step would
+        otherwise compute itself: the first missing ones within ``prefetch_urgent`` of the
+        step (the locations that arrived since the last prefetch). They reach the planner's
+        mirror with this ask; the loop spends their time before the budget starts (the
+        commands of this tick are out already, and the answer is needed at the next
+        deadline). Deterministic: what is computed depends on the path only."""
+        n_max = self.options.ask_prefetch
+        cycle = self.cycle
+        maps = cycle.maps
+        if n_max < 1 or maps is None or cycle.path_done:
+            return
+        j0 = max(cycle.k + 1, maps.first_retained)
+        end = min(len(maps), j0 + self.options.prefetch_urgent)
+        if j0 >= end:
+            return
+        j = maps.first_missing(j0, end)
+        if j < end:
+            maps.prefetch(j, min(end, j + n_max))
+
     async def _plan(self) -> None:
         """drain → begin → ask → finish: the next tick's commands; this tick's events."""
         cycle = self.cycle
@@ -906,6 +930,8 @@ class Loop:
             out = cycle.finish(None)
         else:
             cut_off = self.runner.cut_off
+            if not cut_off:
+                self._prefetch_for_ask()
             answer = await self.runner.ask(ctx, self._accept_arrivals)
             out = cycle.finish(answer.answer, missed=answer.missed, error=answer.error)
         record = out.record
