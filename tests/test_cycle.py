@@ -190,7 +190,13 @@ def test_a_new_path_starts_cleanly_and_the_cut_one_is_reported() -> None:
     second = hold_locations(15, path="b")
     outs = run_ticks(cycle, second, planner.step, 30)
     events = [e for o in outs for e in o.events]
-    assert any(e["kind"] == "path_cut" for e in events)
+    (cut,) = [e for e in events if e["kind"] == "path_cut"]
+    assert cut["path"] == "a"  # the path that was cut, not the one that replaced it
+    assert cut["reason"].endswith("a new path started")
     assert any(e["kind"] == "path_start" for e in events)
     pulses = [o.commands.pulse_seq for o in outs if o.commands.pulse_seq is not None]
     assert pulses == list(range(15))
+    run_ticks(cycle, hold_locations(20, path="c")[:6], planner.step, 6)
+    aborted = cycle.abort("the robot link is down")
+    assert aborted is not None
+    assert (aborted["kind"], aborted["path"]) == ("path_cut", "c")

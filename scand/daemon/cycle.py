@@ -128,6 +128,7 @@ class Cycle:
         self._reset_planner: Callable[[TableState], None] | None = None
         self._reserve = 0  # samples announced by reserve() and not fed yet
         self._cut = False  # the current path was cut (abort): its later slots are reported
+        self.path_id: str | None = None  # the id of the path being run (None: unnamed)
         self._cut_through = -1  # the last slot of the cut path reported so far
 
     # ------------------------------------------------------------------ arrivals
@@ -137,8 +138,10 @@ class Cycle:
         self._reset_planner = planner.reset
 
     def _start_path(self) -> None:
-        if self.maps is not None and not self.path_done:
-            self._events.append(_event(PATH_CUT, f"path cut at step {self.k}", self.k))
+        if self.maps is not None and not self.path_done:  # a new path replaces this one
+            self._events.append(_event(PATH_CUT, f"path cut at step {self.k}: a new path "
+                                       "started", self.k, **self._path_field()))
+        self.path_id = self.assembler.path_id
         self.maps = MapCache(self.cell, store_q=False)  # the arm's targets are exact IK
         self.k = -1
         self.move = None
@@ -267,7 +270,12 @@ class Cycle:
         self._ctx = None
         self._cut = True
         self._cut_through = self.k  # the slots after it: reported with the next tick's events
-        return _event(PATH_CUT, f"path cut at step {self.k}: {reason}", self.k)
+        return _event(PATH_CUT, f"path cut at step {self.k}: {reason}", self.k,
+                      **self._path_field())
+
+    def _path_field(self) -> dict[str, Any]:
+        """``{"path": id}`` of the path being run, or nothing for an unnamed one."""
+        return {} if self.path_id is None else {"path": self.path_id}
 
     def _report_cut_rest(self) -> None:
         """The slots of a cut path after its last step, known now or arriving later, are
