@@ -121,7 +121,8 @@ def matrix_to_ypr(R: ArrayLike, eps: float = 1e-12) -> FloatArray:
     """Rotation ``(..., 3, 3)`` to Adept yaw-pitch-roll (rad, ``(..., 3)``).
 
     Pitch is in ``[0, π]``. Where ``sin(pitch) < eps`` (the approach axis along ±z) only
-    yaw ± roll is defined: roll is set to 0 and yaw carries the whole rotation about z.
+    yaw ± roll is defined: pitch is taken as exactly 0 or π, roll is set to 0 and yaw
+    carries the whole rotation about z (the angles so give ``R`` back within ``eps``).
     """
     R_ = np.asarray(R, dtype=float)
     sp = np.hypot(R_[..., 0, 2], R_[..., 1, 2])
@@ -133,6 +134,7 @@ def matrix_to_ypr(R: ArrayLike, eps: float = 1e-12) -> FloatArray:
     sign = np.where(R_[..., 2, 2] >= 0.0, 1.0, -1.0)
     yaw_sing = np.arctan2(sign * R_[..., 1, 0], sign * R_[..., 0, 0])
     yaw = np.where(regular, yaw, yaw_sing)
+    pitch = np.where(regular, pitch, np.where(sign > 0.0, 0.0, np.pi))
     return np.stack([yaw, pitch, roll], axis=-1)
 
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -56,6 +56,7 @@ def test_ypr_is_adept_zyz() -> None:
 
 @settings(max_examples=300, deadline=None)
 @given(ypr=ypr_vectors)
+@example(ypr=np.full(3, -6.34388243e-13))  # a pitch just off 0: the singular branch, CI found
 def test_ypr_round_trip(ypr: np.ndarray) -> None:
     R = ypr_to_matrix(ypr)
     back = matrix_to_ypr(R)
