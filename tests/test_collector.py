@@ -63,3 +63,14 @@ def test_taking_over_leaves_a_disabled_collector_alone() -> None:
     finally:
         if was_enabled:
             gc.enable()
+
+
+def test_a_tick_that_never_has_the_time_still_collects(collector: _Collector) -> None:
+    junk = make_young_objects()
+    ticks = 0
+    while gc.get_count()[0] >= gc.get_threshold()[0]:
+        ticks += 1
+        assert ticks <= _Collector.MAX_SKIPS + 1, "the collection was put off for good"
+        collector.spare_time(idle=False, left_s=-1e-3)  # Δt shorter than the reserve
+    assert ticks == _Collector.MAX_SKIPS + 1
+    del junk

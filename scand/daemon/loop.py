@@ -372,7 +372,7 @@ class _Collector:
     collects the young generations when they are due and their last cost fits in the time
     left before the next deadline (else at a later tick: a collection of the middle
     generation takes 1–3 ms at 100 Hz; a skipped one's expected cost shrinks by a tenth at
-    every skip, so it runs within a few ticks whatever), and the whole heap while no path
+    every skip, and it runs after ``MAX_SKIPS`` skips whatever), and the whole heap while no path
     runs but not more often than every ``IDLE_FULL_EVERY_S``, and at the latest every
     ``FULL_EVERY_S`` whatever the time left (one slow tick in that while: cyclic garbage
     never piles up). A full collection walks every object made since the heap was frozen:
@@ -380,9 +380,11 @@ class _Collector:
 
     FULL_EVERY_S = 600.0  # s, longest between two full collections, path or not
     IDLE_FULL_EVERY_S = 60.0  # s, least between two full collections while idle
+    MAX_SKIPS = 100  # ticks a due young collection waits at most for the time to fit
 
     def __init__(self) -> None:
         self._last_full = time.monotonic()
+        self._skipped = 0  # ticks the due young collection has waited so far
         # s, the last cost of a collection of generation 0 and of 1 (up to it), guessed
         # high until measured
         self._cost_s = [1e-3, 3e-3]
@@ -409,13 +411,16 @@ class _Collector:
         gen = 1 if c1 >= g1 else 0 if c0 >= g0 else None
         if gen is None:
             return
-        if left_s < self._cost_s[gen]:
-            # a cost inflated once (a stall of the machine) shrinks at every skip: what is
-            # due runs within a few ticks whatever
+        if left_s < self._cost_s[gen] and self._skipped < self.MAX_SKIPS:
+            # a cost inflated once (a stall of the machine) shrinks at every skip, and a
+            # tick that never has the time (a Δt shorter than the reserve) collects after
+            # MAX_SKIPS: what is due runs whatever
             self._cost_s[gen] *= 0.9
+            self._skipped += 1
             return
         gc.collect(gen)
         self._cost_s[gen] = time.monotonic() - now
+        self._skipped = 0
 
     def give_back(self) -> None:
         gc.enable()
