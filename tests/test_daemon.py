@@ -25,6 +25,7 @@ import msgspec
 import pytest
 import structlog
 import zenoh
+from test_realtime import needs_fifo
 
 from scand.cell import Cell
 from scand.config import Config, loads_config
@@ -241,24 +242,7 @@ async def test_deadline_misses_fall_back_within_limits() -> None:
     assert summary.measured + summary.not_measured == STEPS
 
 
-def _fifo_permitted() -> bool:
-    from scand.daemon import realtime
-
-    box: list[bool] = []
-
-    def probe() -> None:
-        done = realtime.promote(2, -1)
-        box.append(done.priority == 2)
-        realtime.restore(done)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return box[0]
-
-
-@pytest.mark.skipif(not (hasattr(os, "SCHED_FIFO") and _fifo_permitted()),
-                    reason="SCHED_FIFO not permitted here")
+@needs_fifo
 async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs() -> None:
     cpu = max(os.sched_getaffinity(0))
     config = make_config()

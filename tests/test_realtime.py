@@ -38,6 +38,7 @@ def in_thread(fn: Callable[[], Any]) -> Any:
 
 
 def fifo_permitted() -> bool:
+    """Whether a thread of this process may take SCHED_FIFO (tried in a thread, undone)."""
     def probe() -> bool:
         done = realtime.promote(2, -1)
         ok = done.priority == 2
@@ -46,8 +47,7 @@ def fifo_permitted() -> bool:
     return hasattr(os, "SCHED_FIFO") and in_thread(probe)
 
 
-needs_fifo = pytest.mark.skipif(not (hasattr(os, "SCHED_FIFO") and fifo_permitted()),
-                                reason="SCHED_FIFO not permitted here")
+needs_fifo = pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 
 
 def test_nothing_asked_nothing_changed() -> None:
