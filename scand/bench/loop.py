@@ -58,7 +58,6 @@ import resource
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -272,15 +271,9 @@ class _ProcessGenerator:
         self._proc: asyncio.subprocess.Process | None = None
 
     async def open(self) -> None:
-        import scand
+        from scand.bench.child import start_child
 
-        env = dict(os.environ)
-        root = str(Path(scand.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self._proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-c", "from scand.bench.loop import generator_child; "
-                                  "generator_child()",
-            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, env=env)
+        self._proc = await start_child("scand.bench.loop", "generator_child")
         assert self._proc.stdin is not None
         assert self._proc.stdout is not None
         self._proc.stdin.write(self.spec + b"\n")
@@ -615,24 +608,24 @@ def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds:
         cpu_cfg = bench_config(base, cpu_rate_hz, planner, **sched)
         cpu_ticks = max(1, round(cpu_seconds * cpu_rate_hz))
         figures["cpu_run"] = asyncio.run(measure_run(cpu_cfg, ticks=cpu_ticks, **kw))
+    stalls = None
     if witness is not None:
         stalls = witness.stop()
         figures["witness"] = {"fifo": witness.fifo, "cpus": witness.cpus}
-        for key in ("loop", "cpu_run"):
-            part = figures.get(key)
-            if part is None:
-                continue
-            t0, t1 = part["window_s"]
-            seen = [st for st in stalls if t0 <= st.t <= t1]
-            part["stalls"] = {
-                "n": len(seen),
-                "max_ms": max((st.duration_s for st in seen), default=0.0) * 1e3,
-                "total_ms": sum(st.duration_s for st in seen) * 1e3,
-                **{what: _attribute(iv, stalls, t0, t1)
-                   for what, iv in (part.pop("outliers") or {}).items()}}
     for key in ("loop", "cpu_run"):
-        if key in figures:
-            figures[key].pop("outliers", None)
+        part = figures.get(key)
+        if part is None:
+            continue
+        outliers = part.pop("outliers") or {}  # the raw intervals stay out of the figures
+        if stalls is None:
+            continue
+        t0, t1 = part["window_s"]
+        seen = [st for st in stalls if t0 <= st.t <= t1]
+        part["stalls"] = {
+            "n": len(seen),
+            "max_ms": max((st.duration_s for st in seen), default=0.0) * 1e3,
+            "total_ms": sum(st.duration_s for st in seen) * 1e3,
+            **{what: _attribute(iv, stalls, t0, t1) for what, iv in outliers.items()}}
     return figures
 
 

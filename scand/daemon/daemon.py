@@ -407,13 +407,11 @@ async def run_daemon(
         rt_loop = realtime.promote(dcfg.realtime_priority, dcfg.cpu)
         stack.callback(realtime.restore, rt_loop)
         rt_planner = runner.promote(max(0, dcfg.realtime_priority - 1), dcfg.cpu)
-        refused = rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused]
-        if refused:
-            log.warning("real-time scheduling refused: running on without it",
-                        refused="; ".join(refused))
+        refused = "; ".join(rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused])
         scheduling = realtime.describe(rt_loop, rt_planner)
         if refused:
-            scheduling += f" (refused: {'; '.join(refused)})"
+            log.warning("real-time scheduling refused: running on without it", refused=refused)
+            scheduling += f" (refused: {refused})"
         loop.publish_event({"kind": "started", "reason": _start_reason(
             name, cell, devices, table, robot, probe, findings) + f"; {scheduling}",
             "scheduling": scheduling, **findings.fields()})

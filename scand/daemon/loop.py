@@ -877,15 +877,11 @@ class Loop:
         still (a virtual clock: everything up to ``prefetch_ahead``)."""
         opts = self.options
         while True:
-            cycle = self.cycle
-            maps = cycle.maps
-            if maps is None or cycle.path_done:
+            maps = self.cycle.maps
+            found = self._first_missing_ahead(opts.prefetch_ahead)
+            if maps is None or found is None:
                 return
-            j0 = max(cycle.k + 1, maps.first_retained)
-            end = min(len(maps), j0 + opts.prefetch_ahead)
-            if j0 >= end:
-                return
-            j = maps.first_missing(j0, end)
+            j0, j, end = found
             if j >= j0 + opts.prefetch_urgent and end - j < opts.prefetch_batch:
                 return  # not needed soon: wait until a whole (cheaper) batch is missing
             if isinstance(self.clock, VirtualClock):  # the same batches on every run
@@ -894,7 +890,7 @@ class Loop:
                 left = until - self.clock.now()
                 n = min(end - j, max(1, int(opts.prefetch_slice_s / self._column_s)),
                         int(left / self._column_s))
-            if j >= end or n < 1:
+            if n < 1:
                 return
             t0 = time.perf_counter()
             done = maps.prefetch(j, j + n)
@@ -911,17 +907,27 @@ class Loop:
         commands of this tick are out already, and the answer is needed at the next
         deadline). Deterministic: what is computed depends on the path only."""
         n_max = self.options.ask_prefetch
+        maps = self.cycle.maps
+        found = self._first_missing_ahead(self.options.prefetch_urgent) if n_max >= 1 else None
+        if maps is None or found is None:
+            return
+        _, j, end = found
+        maps.prefetch(j, min(end, j + n_max))
+
+    def _first_missing_ahead(self, ahead: int) -> tuple[int, int, int] | None:
+        """``(j0, j, end)``: the columns ``[j0, end)`` of the path's map from the next step
+        on, at most ``ahead`` of them, and ``j`` the first of them not computed yet; None
+        when no path runs or all of them are computed."""
         cycle = self.cycle
         maps = cycle.maps
-        if n_max < 1 or maps is None or cycle.path_done:
-            return
+        if maps is None or cycle.path_done:
+            return None
         j0 = max(cycle.k + 1, maps.first_retained)
-        end = min(len(maps), j0 + self.options.prefetch_urgent)
+        end = min(len(maps), j0 + ahead)
         if j0 >= end:
-            return
+            return None
         j = maps.first_missing(j0, end)
-        if j < end:
-            maps.prefetch(j, min(end, j + n_max))
+        return (j0, j, end) if j < end else None
 
     async def _plan(self) -> None:
         """drain → begin → ask → finish: the next tick's commands; this tick's events."""
