@@ -86,7 +86,6 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Final
 
 import msgspec
@@ -661,15 +660,9 @@ class _Publishers:
 
     async def start(self, spec: _LoadSpec, timeout_s: float = 60.0) -> None:
         """Start the child and wait until every publisher matches the daemon's subscriber."""
-        import scand
+        from scand.bench.child import start_child
 
-        env = dict(os.environ)
-        root = str(Path(scand.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self._proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-c", "from scand.bench.soak import publishers_child; "
-                                  "publishers_child()",
-            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, env=env)
+        self._proc = await start_child("scand.bench.soak", "publishers_child")
         assert self._proc.stdin is not None
         assert self._proc.stdout is not None
         self._proc.stdin.write(msgspec.json.encode(spec) + b"\n")
