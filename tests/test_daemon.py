@@ -332,7 +332,12 @@ async def test_robot_link_dropped_mid_scan_cuts_the_path_and_goes_on() -> None:
 
 async def test_a_silent_table_is_a_link_failure_until_it_answers_again() -> None:
     config = make_config()
-    scan = Scan(config, stop_when=lambda t: "link_up" in t.kinds())
+
+    def found_and_on(t: Any) -> bool:  # the table found again, and 3 ticks run since
+        found = [e["tick"] for e in t.events if e["kind"] == "table_found"]
+        return bool(found) and bool(t.records) and t.records[-1]["tick"] >= found[0] + 3
+
+    scan = Scan(config, stop_when=found_and_on)
     silenced: list[int] = []
 
     def silence(kind: str, payload: dict[str, Any]) -> None:
@@ -360,7 +365,12 @@ async def test_a_silent_table_is_a_link_failure_until_it_answers_again() -> None
     records = scan.trace.records
     quiet = [r["acks"]["table"] for r in records if down["tick"] - 5 < r["tick"] < up["tick"]]
     assert quiet.count(False) >= 5  # 0.5 s of silence at 25 Hz: ticks without an answer
-    assert all(r["acks"]["table"] for r in records if r["tick"] >= up["tick"])
+    # the table lane read where the table is before its next setpoint, and said so
+    found = events[kinds.index("table_found")]
+    assert found["tick"] >= up["tick"]
+    after = [r["acks"]["table"] for r in records if r["tick"] > found["tick"]]
+    assert len(after) >= 3
+    assert all(after)
     limits_ok(scan.cell, records)
 
 

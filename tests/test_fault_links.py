@@ -413,14 +413,14 @@ def _run_once(script: Script, *, tcp_table: bool) -> Outcome:
 def check_commands(out: Outcome) -> None:
     """Every commanded table state (the records) inside ω_max, and |Δω| ≤ α_max·Δt from
     each tick to the next: what scand commands never leaves the cell's limits. The one
-    exception: the tick after a table link came back, whose command starts from where the
-    table really is (the ``link_up`` event says "re-anchored" and both states)."""
+    exception: the tick after a failed table link answered again, whose command starts from
+    where the table really is (the ``table_found`` event says where, and where scand had
+    it)."""
     w_max = math.degrees(out.cell.omega_max)
     a_step = math.degrees(out.cell.alpha_max) * out.cell.dt
     records = out.trace.records
     assert records
-    anchored = {e["tick"] + 1 for e in out.trace.events
-                if e["kind"] == "link_up" and "re-anchored" in e.get("reason", "")}
+    anchored = {e["tick"] + 1 for e in out.trace.events if e["kind"] == "table_found"}
     for a, b in pairwise(records):
         assert b["tick"] == a["tick"] + 1, (a["tick"], b["tick"])
         assert abs(b["omega"]) <= w_max * (1 + 1e-9), b
@@ -449,14 +449,18 @@ def check_setpoints(out: Outcome) -> None:
 def check_brakes_to_rest(out: Outcome, cut: dict[str, Any], end_tick: float = math.inf) -> None:
     """From the cut on (until ``end_tick``): the table commanded to rest within α_max as fast
     as it can (|ω|/(α_max·Δt) ticks, plus the tick in flight), then held at rest; the arm
-    holds (no joint target goes out) and no pulse goes out."""
+    holds (no joint target goes out) and no pulse goes out. Where the table was found
+    elsewhere (a ``table_found`` event: its command then starts from the table's real state),
+    the braking is counted again from there."""
     records = out.records(cut["tick"], end_tick)
     assert len(records) >= 3, records
     a_step = math.degrees(out.cell.alpha_max) * out.cell.dt
-    w0 = abs(records[0]["omega"])
-    rest = next((i for i, r in enumerate(records) if r["omega"] == 0.0), None)
+    anchored = {e["tick"] + 1 for e in out.trace.events if e["kind"] == "table_found"}
+    start = max((i for i, r in enumerate(records) if r["tick"] in anchored), default=0)
+    rest = next((i for i, r in enumerate(records) if i >= start and r["omega"] == 0.0), None)
     assert rest is not None, f"never at rest after the cut: {[r['omega'] for r in records]}"
-    assert rest <= math.ceil(w0 / a_step - 1e-9) + 2, [r["omega"] for r in records]
+    w0 = abs(records[start]["omega"])
+    assert rest - start <= math.ceil(w0 / a_step - 1e-9) + 2, [r["omega"] for r in records]
     assert all(r["omega"] == 0.0 for r in records[rest:])
     after = records[1:]  # the cut's own tick may still measure the location planned for it
     assert all(r["seq"] is None for r in after), [r["seq"] for r in after]
@@ -905,17 +909,26 @@ def test_a_pulled_table_cable_does_not_speed_the_table_up(table_unplugged: Outco
     assert fastest <= max(abs(pulled.omega_deg_s), w_cmd) + 1.0, (fastest, pulled, w_cmd)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "scand/daemon/loop.py Loop._link_up / Loop._table_job: when the table link answers again "
-    "scand does not take the table's encoder angle back into Cycle.table, so its first "
-    "setpoints drive the table back to where scand last commanded it: an unplanned, "
-    "unreported move made at the controller's own limits"))
 def test_a_table_link_back_up_starts_from_where_the_table_is(table_unplugged: Outcome) -> None:
+    """The table's watchdog stopped it while unplugged, away from where scand commanded it:
+    once it answers, scand reads its encoder before any setpoint, says so, and plans on from
+    there (no move back to the old command)."""
     out = table_unplugged
     back = out.notes["replugged"]
     after = [sp for sp in out.setpoints if sp.t_s > back.t_s]
     assert after
     assert abs(after[0].theta_deg - back.theta_deg) < 0.5, (after[0], back)
+    found = out.first("table_found")
+    assert abs(found["theta"] - back.theta_deg) < 0.5, (found, back)
+    assert found["reason"].startswith("the table is at "), found
+    up = out.first("link_up", "table")
+    assert found["tick"] >= up["tick"]
+    records = out.records(found["tick"] + 1, math.inf)
+    assert records
+    assert abs(records[0]["theta"] - back.theta_deg) < 0.5, (records[0], back)
+    unknown = [r for r in out.records() if r["tick"] <= found["tick"]
+               and r["acks"]["table"] is False]
+    assert unknown  # the ticks that read the encoder instead sent no setpoint
 
 
 # ------------------------------------------------------------------------------ table: hang-up

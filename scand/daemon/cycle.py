@@ -47,6 +47,10 @@ FloatArray = NDArray[np.float64]
 #: Columns of the map kept behind the step being measured (older ones are released).
 KEEP_BEHIND = 8
 
+#: rad, how far the table may be found from where scand commanded it (after its link
+#: failed) before a path started meanwhile is cut (0.05°: a drive's tracking error)
+REANCHOR_TOL_RAD = math.radians(0.05)
+
 
 @dataclass(frozen=True)
 class Commands:
@@ -272,6 +276,18 @@ class Cycle:
         self._cut_through = self.k  # the slots after it: reported with the next tick's events
         return _event(PATH_CUT, f"path cut at step {self.k}: {reason}", self.k,
                       **self._path_field())
+
+    def reanchor_table(self, found: TableState) -> dict[str, Any] | None:
+        """The table is at ``found`` (rad, rad/s: its encoder, read after its link failed):
+        the commanded state becomes that, so the next setpoint holds it there (or brakes it
+        within α_max) instead of driving it back to where it was last commanded. A path
+        running since (started while the table was not followed) is cut when the table is
+        more than ``REANCHOR_TOL_RAD`` off: its steps were planned for a table that was not
+        there. Returns that ``path_cut`` event, or None."""
+        off = abs(found.theta - self.table.theta) > REANCHOR_TOL_RAD
+        cut = self.abort("the table link came back with the table elsewhere") if off else None
+        self.table = found
+        return cut
 
     def _path_field(self) -> dict[str, Any]:
         """``{"path": id}`` of the path being run, or nothing for an unnamed one."""

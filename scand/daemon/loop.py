@@ -72,7 +72,8 @@ from scand.daemon.deadline import PlannerRunner
 from scand.links.errors import LinkError
 from scand.links.probe import ProbeLink
 from scand.links.robot import RobotLink
-from scand.links.table import TableLink
+from scand.links.table import EncoderReading, TableLink
+from scand.planning.interface import TableState
 from scand.toolpath import Location
 
 __all__ = [
@@ -105,6 +106,9 @@ _VIRTUAL_BATCH = 32  # columns a prefetch batch computes on a virtual clock
 _FEED_CHUNK = 16  # items fed into the cycle at a time (~0.25 ms for 16 locations)
 _POLL_FEED_S = 5e-4  # s, longest a poll (or the tick's own intake) feeds the cycle
 _BACKLOG_MAX = 4096  # items taken from the bus ahead of the cycle; more wait in the bus
+#: ``acks.table`` false with this error: the table's encoder was read instead of a setpoint
+#: (its link failed, and where the table is was not known)
+TABLE_UNKNOWN = "no setpoint: reading where the table is, its link having failed"
 _SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
 
 
@@ -465,6 +469,10 @@ class Loop:
         self._lanes: dict[str, _Lane] = {name: _Lane() for name in LINK_NAMES}
         self._control: set[asyncio.Task[None]] = set()
         self._reopen: dict[str, asyncio.Task[None]] = {}
+        # the table link failed: where the table is is unknown until its encoder is read
+        # again (no setpoint goes out meanwhile), and the reading is taken before a plan
+        self._table_lost = False
+        self._table_found: EncoderReading | None = None
         self._pending: tuple[Commands, dict[str, Any]] | None = None  # for the next tick
         self._inflight: _Issue | None = None  # issued, its record not yet published
         self._path_maps: object = None  # the cycle's map of the path being run
@@ -630,6 +638,20 @@ class Loop:
         assert table is not None
         c = issue.commands
         sent.issued_s = self.clock.now()
+        if self._table_lost:
+            # the link answers again (or is tried): read where the table is instead of
+            # sending a setpoint planned from where scand last commanded it
+            try:
+                reading = await table.encoder()
+            except (LinkError, ValueError) as exc:
+                self._lane_failed("table", sent, exc)
+                return
+            sent.ok, sent.error = False, TABLE_UNKNOWN
+            issue.theta_measured = reading.theta_rad
+            if self._table_lost:
+                self._table_found = reading
+            self._lane_ok("table")
+            return
         try:
             # velocity feed-forward only: the α from this tick on is planned after the
             # setpoint goes out, and the one that led here, extrapolated by the drive until
@@ -780,13 +802,18 @@ class Loop:
                 self.publish_event({"kind": kind, "link": name, "reason": reason})
 
     def _link_down(self, name: str, reason: str) -> None:
+        link = getattr(self.links, name)
+        if name == "table":
+            # whether the last setpoints reached the table or not (its drive extrapolates the
+            # last one it got, then its watchdog stops it), where it is is read, not assumed,
+            # once it answers again
+            self._table_lost, self._table_found = True, None
         if self.up.get(name):
             self.up[name] = False
             self.publish_event({"kind": "link_down", "link": name, "reason": reason})
         cut = self.cycle.abort(f"{name} link down: {reason}")
         if cut is not None:
             self._path_ended(cut)
-        link = getattr(self.links, name)
         if name != "robot" and link is not None and not link.is_open and not self._stopping:
             task = self._reopen.get(name)
             if task is None or task.done():
@@ -929,9 +956,33 @@ class Loop:
         j = maps.first_missing(j0, end)
         return (j0, j, end) if j < end else None
 
+    def _take_table_reading(self) -> None:
+        """The table was found (its encoder read after its link failed): plan on from
+        there (:meth:`Cycle.reanchor_table`), with a ``table_found`` event."""
+        reading, self._table_found = self._table_found, None
+        if reading is None:
+            return
+        self._table_lost = False
+        cell = self.cycle.cell
+        omega = min(cell.omega_max, max(-cell.omega_max, reading.omega_rad_s))
+        # where it is now (this tick's deadline just passed): the reading carried on at its
+        # speed for its age (at most two ticks: an older reading is taken as it is)
+        age = min(2.0 * cell.dt, max(0.0, reading.age_at(asyncio.get_running_loop().time())))
+        found = TableState(reading.theta_rad + reading.omega_rad_s * age, omega)
+        was = self.cycle.table
+        cut = self.cycle.reanchor_table(found)
+        self.publish_event({"kind": "table_found", "seq": None, "reason": (
+            f"the table is at {math.degrees(found.theta):.3f} deg, "
+            f"{math.degrees(found.omega):.3f} deg/s (commanded: {math.degrees(was.theta):.3f} "
+            f"deg, {math.degrees(was.omega):.3f} deg/s): its commands go on from there"),
+            "theta": math.degrees(found.theta), "omega": math.degrees(found.omega)})
+        if cut is not None:
+            self._path_ended(cut)
+
     async def _plan(self) -> None:
         """drain → begin → ask → finish: the next tick's commands; this tick's events."""
         cycle = self.cycle
+        self._take_table_reading()
         self._take_from_bus()
         self._feed(self._feed_budget_s)
         ctx = cycle.begin(())
