@@ -53,8 +53,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -116,6 +117,13 @@ CTG_REFRESH = 50
 
 #: Columns read per chunk while pricing: 8, then 16, 32, … (the granularity of pruning).
 FIRST_CHUNK = 8
+
+#: A step stops pricing (and answers with its cheapest priced ray) this long before the
+#: instant its answer is needed (``StepContext.answer_by``): at most STOP_MARGIN_S, and at
+#: most STOP_MARGIN_SHARE of its whole budget. The margin covers the rest of the step (the
+#: range check, which may run IK) and the answer's way to the loop's thread.
+STOP_MARGIN_S = 1e-3
+STOP_MARGIN_SHARE = 0.15
 
 _RAD2DEG = 180.0 / math.pi
 
@@ -450,7 +458,9 @@ class RayCosts:
     ``cost`` ``(n,)``: the ray's cost (inf where it was pruned); ``reach`` ``(n,)``: steps it
     reached before the forbidden area (L when it is complete; meaningless where pruned);
     ``pruned`` ``(n,)``: it stopped because it could not beat the best cost; ``columns``: how
-    many columns ahead some ray was sampled; ``sampled``: how many ray steps were sampled.
+    many columns ahead some ray was sampled; ``sampled``: how many ray steps were sampled;
+    ``unpriced``: rays still being priced when the time ran out (``stop_at`` of
+    :func:`evaluate_rays`; their cost is inf, and they are not ``pruned``).
     """
 
     cost: FloatArray
@@ -458,6 +468,7 @@ class RayCosts:
     pruned: BoolArray
     columns: int
     sampled: int
+    unpriced: int = 0
 
     @property
     def best(self) -> int:
@@ -495,16 +506,24 @@ class _Pricing:
     within: tuple[float, float]  # bounds of theta (rad)
     columns: int = 0
     sampled: int = 0
+    unpriced: int = 0
 
-    def sweep(self, rows: IntArray, chunks: tuple[tuple[int, int], ...]) -> None:
+    def sweep(self, rows: IntArray, chunks: tuple[tuple[int, int], ...],
+              stop_at: float = math.inf, clock: Callable[[], float] = time.perf_counter
+              ) -> None:
         """Price the rays ``rows`` (ascending indices) over column ranges ``chunks``, pruning
-        the live ones against the best final cost after each (in place)."""
+        the live ones against the best final cost after each (in place). Before each chunk,
+        once ``clock()`` has reached ``stop_at`` (s), the live rays are left unpriced."""
         L = self.aw.shape[1]
         idx = rows  # the live rays
         part = np.zeros(idx.size)  # their cost so far
         best = float(self.final.min())
+        timed = stop_at < math.inf
         for s, e in chunks:
             if idx.size == 0:
+                return
+            if timed and clock() >= stop_at:
+                self.unpriced += idx.size
                 return
             self.columns = max(self.columns, e)
             self.sampled += idx.size * (e - s)
@@ -563,6 +582,8 @@ def evaluate_rays(
     first: IntArray | None = None,
     terminal: FloatArray | None = None,
     window: PackedColumns | None = None,
+    stop_at: float = math.inf,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> RayCosts:
     """Price ``rays`` whose step m (1 … L) is location ``j0 + m − 1`` of ``maps``.
 
@@ -579,6 +600,12 @@ def evaluate_rays(
     The map is read through ``window`` (:class:`PackedColumns` holding columns j0 … j0+L−1 of
     ``maps``, e.g. the planner's, kept from step to step) or, without one, through columns
     packed for this call; both read f exactly as :func:`sample_columns`.
+
+    ``stop_at`` (s on ``clock``'s time; inf: never) makes the pricing *anytime*: the rays
+    ``first`` are always priced whole; the others are left unpriced (cost inf, counted in
+    ``RayCosts.unpriced``) from the first chunk that would start at or after ``stop_at``.
+    The cheapest *priced* ray is then the answer; without a stop the result is exactly the
+    same as before.
     """
     n, L = rays.n, rays.length
     if window is None:
@@ -603,8 +630,9 @@ def evaluate_rays(
         work.sweep(np.flatnonzero(seeded), ((0, L),))
     others = ~seeded & (rest[:, 0] <= work.final.min())
     work.pruned[~seeded & ~others] = True
-    work.sweep(np.flatnonzero(others), _chunks(L))
-    return RayCosts(work.final, work.reach, work.pruned, work.columns, work.sampled)
+    work.sweep(np.flatnonzero(others), _chunks(L), stop_at, clock)
+    return RayCosts(work.final, work.reach, work.pruned, work.columns, work.sampled,
+                    work.unpriced)
 
 
 class _Table:
@@ -920,7 +948,7 @@ class RayShooting:
                                       complete=ctx.path_complete)
         costs = evaluate_rays(rays, ctx.maps, ctx.k + 1, cell.weights, self.options.c_obs,
                               self._c_unreached, fam.first if tail is None else fam.first_replayed,
-                              terminal, window)
+                              terminal, window, stop_at=_stop_at(ctx))
         return rays, costs
 
     def step(self, ctx: StepContext) -> StepResult:
@@ -933,20 +961,48 @@ class RayShooting:
             return rotate_out_of_range(ctx)
         rays, costs = shot
         cell, best = ctx.cell, costs.best
+        partial = costs.unpriced > 0
         alpha = _limited(float(rays.alpha[best, 0]), ctx.state.omega, cell)
         nxt = next_state(ctx.state, alpha, cell.dt)
         window = self._window if self._window_maps is ctx.maps else None
-        if costs.reach[best] < 1 or not _in_range(ctx.maps, ctx.k + 1, nxt.theta, window):
-            return rotate_out_of_range(ctx)
-        self._tail = (ctx.k + 1, nxt, rays.alpha[best, 1:].copy())
-        return StepResult(alpha)
+        j = ctx.k + 1
+        reached = bool(costs.reach[best] >= 1)
+        if reached and not _map_in_range(ctx.maps, j, nxt.theta, window):
+            if time.perf_counter() >= _stop_at(ctx):
+                # no time left for the exact check (IK): answer the ray; the daemon checks
+                # every answer exactly and falls back where it is out of range
+                partial = True
+            else:
+                reached = ctx.maps.value_at(nxt.theta, j).valid
+        if not reached:
+            fallback = rotate_out_of_range(ctx)
+            return replace(fallback, partial=True) if partial else fallback
+        self._tail = (j, nxt, rays.alpha[best, 1:].copy())
+        return StepResult(alpha, partial=partial)
+
+
+def _stop_at(ctx: StepContext) -> float:
+    """When (s, ``time.perf_counter``) this step stops pricing rays: ``STOP_MARGIN_S`` (at
+    most ``STOP_MARGIN_SHARE`` of the budget) before its answer is needed; inf offline."""
+    if not math.isfinite(ctx.answer_by):
+        return math.inf
+    budget = ctx.deadline_s if math.isfinite(ctx.deadline_s) else STOP_MARGIN_S
+    return ctx.answer_by - min(STOP_MARGIN_S, STOP_MARGIN_SHARE * budget)
 
 
 def _in_range(maps: Maps, j: int, theta: float, window: PackedColumns | None = None) -> bool:
     """Whether location ``j`` is reachable at ``theta`` (rad): from the map where the two rows
-    around ``theta`` and their outer neighbours are all reachable, else exactly
-    (``Maps.value_at``, an IK evaluation on a real map: only near the forbidden area). The
-    rows are read from ``window`` where it holds column j."""
+    around ``theta`` and their outer neighbours are all reachable (:func:`_map_in_range`),
+    else exactly (``Maps.value_at``, an IK evaluation on a real map: only near the forbidden
+    area)."""
+    return _map_in_range(maps, j, theta, window) or maps.value_at(theta, j).valid
+
+
+def _map_in_range(maps: Maps, j: int, theta: float, window: PackedColumns | None = None
+                  ) -> bool:
+    """Whether the map alone shows location ``j`` reachable at ``theta`` (rad): the two rows
+    around ``theta`` and their outer neighbours are all reachable (False: it cannot tell, or
+    it is not). The rows are read from ``window`` where it holds column j."""
     n = maps.n_angles
     i0 = math.floor(row_coordinate(theta, n))
     if window is not None and window.base <= j < window.end:
@@ -957,7 +1013,7 @@ def _in_range(maps: Maps, j: int, theta: float, window: PackedColumns | None = N
         valid = maps.valid_columns(j, j + 1)[:, 0]
         if all(valid[(i0 + d) % n] for d in (-1, 0, 1, 2)):
             return True
-    return maps.value_at(theta, j).valid
+    return False
 
 
 def _limited(alpha: float, omega: float, cell: Cell) -> float:

@@ -43,11 +43,12 @@ async def test_measure_run_returns_the_figures() -> None:
     assert f["complete"]
     assert f["ticks"] == TICKS
     assert 0 < f["steps"] <= TICKS
-    for key in ("misses", "busy_misses", "late", "skipped", "fallbacks", "cut_offs",
-                "cut_off_ticks", "pulses_lost"):
+    for key in ("misses", "busy_misses", "partial_answers", "late", "skipped", "fallbacks",
+                "cut_offs", "cut_off_ticks", "pulses_lost"):
         assert isinstance(f[key], int), key
         assert f[key] >= 0, key
     assert f["busy_misses"] <= f["misses"]
+    assert f["partial_answers"] + f["misses"] <= f["planner_asked"]
     assert len(f["missed_ticks"]) <= f["misses"]
 
     for key, n in (("jitter_ms", TICKS), ("work_ms", TICKS)):

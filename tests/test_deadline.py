@@ -10,6 +10,7 @@ No device links here (``Links()``: the cell without devices); the devices are in
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import threading
 import time
@@ -117,9 +118,8 @@ async def test_a_slow_step_misses_exactly_the_ticks_it_takes(runners: Any) -> No
     answers = [await runner.ask(ctx)]  # tick 1: in time
     answers.append(await runner.ask(ctx))  # tick 2: blocks -> the deadline passes
     assert planner.blocked.wait(WAIT_S)
-    t0 = time.perf_counter()
     answers += [await runner.ask(ctx), await runner.ask(ctx)]  # ticks 3, 4: still busy
-    busy_s = time.perf_counter() - t0
+    assert runner.busy  # the blocked step, not the cancelled ones behind it
     planner.release.set()  # the step took "3 ticks"
     assert await runner.idle(WAIT_S)
     answers.append(await runner.ask(ctx))  # tick 5: in time again
@@ -127,10 +127,37 @@ async def test_a_slow_step_misses_exactly_the_ticks_it_takes(runners: Any) -> No
     assert missed == [False, True, True, True, False]
     assert all(a.answer is None for a in answers[1:4])
     assert all(a.error is None for a in answers)
-    assert planner.calls == 3  # a busy tick never asks (nor queues) the planner
-    assert busy_s < BUDGET_S  # a busy tick does not even wait its budget
+    # the steps of ticks 3 and 4 waited behind the blocked one and were cancelled unstarted
+    assert planner.calls == 3
     assert (runner.misses, runner.busy_misses, runner.late_answers) == (3, 2, 1)
+    assert len(planner.seen) == 3
     assert not runner.cut_off
+
+
+async def test_a_step_that_ran_late_delays_the_next_one_but_costs_no_second_tick(
+        runners: Any) -> None:
+    """A step that overruns its deadline (a stall of the machine) and ends within the next
+    tick's budget: the next tick's step runs right after it and answers in time."""
+    planner = Gate(block_calls={1})
+    runner = runners(planner)
+    first = await runner.ask(_context(k=0))  # blocks past its budget
+    assert first.missed
+    assert planner.blocked.wait(WAIT_S)
+    polls = 0
+
+    def release_soon() -> None:  # the loop's poll while it waits: the late step ends now
+        nonlocal polls
+        polls += 1
+        planner.release.set()
+
+    second = await runner.ask(_context(k=1), release_soon)
+    assert polls >= 1
+    assert second == Answer(second.answer, False, None)
+    assert isinstance(second.answer, StepResult)
+    assert [c.k for c in planner.seen] == [0, 1]  # the late step, then this tick's
+    assert (runner.misses, runner.busy_misses, runner.answered) == (1, 0, 1)
+    assert await runner.idle(WAIT_S)
+    assert runner.late_answers == 1  # the first answer came, and was discarded
 
 
 async def test_a_hung_planner_is_cut_off_and_never_stalls(runners: Any) -> None:
@@ -152,11 +179,38 @@ async def test_a_hung_planner_is_cut_off_and_never_stalls(runners: Any) -> None:
     runner.reset(TableState(0.0, 0.0))  # a new path asks the planner again …
     assert not runner.cut_off
     assert [e["kind"] for e in runner.take_events()] == ["planner_restored"]
-    again = await runner.ask(ctx)  # … which is still hung: a miss at once
+    again = await runner.ask(ctx)  # … which is still hung: its step never starts
     assert again.missed
+    assert planner.calls == 1
     assert runner.consecutive_misses == 1
     assert not runner.close(0.05)  # still computing: left behind, close does not hang
     planner.release.set()  # (the fixture waits for the thread to end)
+
+
+class Partial(Gate):
+    """Answers rotate_oor marked as the best found when its time ran out."""
+
+    def step(self, ctx: StepContext) -> StepResult:
+        self.seen.append(ctx)
+        return dataclasses.replace(rotate_out_of_range(ctx), partial=True)
+
+
+async def test_the_step_is_told_when_its_answer_is_needed_and_partial_answers_count(
+        runners: Any) -> None:
+    planner = Partial()
+    runner = runners(planner)
+    t0 = time.perf_counter()
+    answer = await runner.ask(_context())
+    t1 = time.perf_counter()
+    assert answer.answer is not None
+    assert answer.answer.partial
+    assert not answer.missed  # an answer in time, if not the planner's best
+    seen = planner.seen[0]
+    assert t0 + BUDGET_S <= seen.answer_by <= t1 + BUDGET_S
+    assert (runner.answered, runner.partial, runner.misses) == (1, 1, 0)
+    offline = runners(Partial(), budget_s=None)
+    await offline.ask(_context())
+    assert offline.planner.seen[0].answer_by == math.inf
 
 
 async def test_a_raising_planner_gives_an_error_not_a_miss(runners: Any) -> None:

@@ -20,6 +20,7 @@ from plugins.ray_shooting import (
     CostToGo,
     RayShooting,
     _in_range,
+    _map_in_range,
     acceleration_set,
     benchmark_map,
     evaluate_rays,
@@ -31,9 +32,9 @@ from plugins.ray_shooting import (
 from scand.cell import default_cell
 from scand.config import DEFAULT_PLANNERS
 from scand.planning.check import resulting_state, step_error
-from scand.planning.fallback import rotate_out_of_range
+from scand.planning.fallback import next_state, rotate_out_of_range
 from scand.planning.gridmaps import GridMaps
-from scand.planning.interface import StepContext, TableState
+from scand.planning.interface import MapValue, StepContext, TableState
 from scand.planning.runner import Plan, plan_path
 from scand.planning.sampling import (
     PackedColumns,
@@ -767,3 +768,105 @@ def test_planner_on_a_live_path(ahead: int) -> None:
             assert step_error(CELL, maps, k, state, result) is None, k
             state = resulting_state(CELL, state, result)
         assert planner.cost_to_go.batches - batches <= 1
+
+
+# --------------------------------------------------------------------------- anytime pricing
+
+
+def _priced_with(k: int, stop_at: float, clock) -> tuple:
+    """The rays of the planner's step ``k`` on the wall map, priced by evaluate_rays with
+    ``stop_at`` on ``clock``; and their brute-force costs."""
+    maps = wall_map()
+    planner = RayShooting(CELL, {})
+    state = TableState(0.0, -5.0 * DEG)
+    fam = planner._family_of(planner.options.lookahead, CELL.dt)
+    rays = fam.shoot(state, None, CELL.dt, CELL.omega_max, CELL.alpha_max)
+    terminal = planner.cost_to_go.at(maps, k + rays.length, rays.theta[:, -1])
+    c_max = max_step_cost(CELL.weights, CELL.omega_max, CELL.alpha_max)
+    priced = evaluate_rays(rays, maps, k + 1, CELL.weights, 1000.0, c_max, fam.first,
+                           terminal, stop_at=stop_at, clock=clock)
+    brute = _brute_force_costs(rays, maps, k + 1, 1000.0, c_max, terminal)
+    return fam, priced, brute
+
+
+@pytest.mark.parametrize("k", [0, 55])
+def test_pricing_out_of_time_prices_the_seeded_rays_only(k: int) -> None:
+    fam, priced, brute = _priced_with(k, 0.5, lambda: 1.0)  # the time is up from the start
+    seeded = np.zeros(brute.size, dtype=bool)
+    seeded[fam.first] = True
+    np.testing.assert_allclose(priced.cost[seeded], brute[seeded], rtol=1e-12, atol=1e-9)
+    assert np.isinf(priced.cost[~seeded]).all()
+    assert priced.unpriced == int((~seeded & ~priced.pruned).sum()) > 0
+    assert seeded[priced.best]
+
+
+def test_pricing_stopped_after_a_chunk_keeps_every_price_it_made_exact() -> None:
+    calls = iter([0.0] + [1.0] * 100)  # the second chunk would start after the stop
+    _, priced, brute = _priced_with(90, 0.5, lambda: next(calls))
+    done = np.isfinite(priced.cost)
+    assert priced.unpriced > 0
+    np.testing.assert_allclose(priced.cost[done], brute[done], rtol=1e-12, atol=1e-9)
+    assert priced.cost[priced.best] == pytest.approx(brute[done].min(), abs=1e-9)
+    _, whole, _ = _priced_with(90, math.inf, lambda: 1.0)
+    assert whole.unpriced == 0
+    assert whole.cost[whole.best] <= priced.cost[priced.best] + 1e-12
+
+
+def test_pricing_with_time_to_spare_is_the_same_to_the_last_bit() -> None:
+    _, timed, _ = _priced_with(55, 1.0, lambda: 0.0)
+    _, untimed, _ = _priced_with(55, math.inf, lambda: 0.0)
+    np.testing.assert_array_equal(timed.cost, untimed.cost)
+    np.testing.assert_array_equal(timed.pruned, untimed.pruned)
+    assert (timed.unpriced, timed.sampled) == (0, untimed.sampled)
+
+
+def test_a_step_out_of_time_answers_its_best_priced_ray_marked_partial() -> None:
+    import time
+
+    maps = wall_map()
+    state = TableState(0.0, -5.0 * DEG)
+    late = RayShooting(CELL, {})
+    ctx = StepContext(CELL, maps, 55, state, deadline_s=0.007,
+                      answer_by=time.perf_counter() - 1.0)
+    result = late.step(ctx)
+    assert result.partial
+    assert late.last is not None
+    assert late.last[1].unpriced > 0
+    assert step_error(CELL, maps, 55, state, result) is None  # valid, within the limits
+    rays, costs = late.last
+    assert result.alpha == pytest.approx(rays.alpha[costs.best, 0])
+    full = RayShooting(CELL, {}).step(StepContext(CELL, maps, 55, state))
+    assert not full.partial
+    spare = RayShooting(CELL, {}).step(
+        StepContext(CELL, maps, 55, state, deadline_s=0.007,
+                    answer_by=time.perf_counter() + 3600.0))
+    assert spare == full  # time to spare: the very same answer
+
+
+class _CountingMaps(GridMaps):
+    """A grid map that counts its exact evaluations."""
+
+    exact = 0
+
+    def value_at(self, theta: float, j: int) -> MapValue:
+        self.exact += 1
+        return super().value_at(theta, j)
+
+
+def test_a_step_out_of_time_leaves_the_exact_range_check_to_the_daemon() -> None:
+    import time
+
+    base = wall_map()
+    maps = _CountingMaps(base.columns(0, len(base)))
+    # at the wall's edge (rows up to 40° are forbidden from step 100): the map cannot tell
+    state = TableState(41.0 * DEG, 0.0)
+    hurried = RayShooting(CELL, {}).step(StepContext(
+        CELL, maps, 99, state, deadline_s=0.007, answer_by=time.perf_counter() - 1.0))
+    assert hurried.partial
+    assert not hurried.delayed
+    nxt = next_state(state, hurried.alpha, CELL.dt)
+    assert not _map_in_range(base, 100, nxt.theta)  # only an exact check could tell …
+    assert maps.exact == 0  # … and a step out of time leaves it to the daemon
+    calm = RayShooting(CELL, {}).step(StepContext(CELL, maps, 99, state))
+    assert not calm.partial
+    assert maps.exact >= 1  # the same step with time: checked exactly

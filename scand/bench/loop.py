@@ -187,7 +187,7 @@ class _Window:
             **{name: getattr(stats, name) for name in _Window.COUNTERS},
             "jitter_i": len(stats.jitter_s), "spread_i": len(stats.spread_s),
             "work_i": len(stats.work_s),
-            "asked": runner.asked, "answered": runner.answered,
+            "asked": runner.asked, "answered": runner.answered, "partial": runner.partial,
             "busy_misses": runner.busy_misses, "late_answers": runner.late_answers,
             "cut_offs": runner.cut_offs,
             "compute_i": len(runner.compute_s),
@@ -563,6 +563,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
         "planner_asked": delta("asked"),
         "misses": delta("misses"),
         "busy_misses": delta("busy_misses"),
+        "partial_answers": delta("partial"),
         "late_answers": delta("late_answers"),
         "missed_ticks": miss_at,
         "late": delta("late"),
@@ -657,7 +658,8 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
 
     rows = [
         (f"deadline misses ({hz}; {lp['busy_misses']} of them: an earlier step still running)",
-         f"{lp['misses']} of {lp['planner_asked'] + lp['busy_misses']} asks{seen('miss')}",
+         f"{lp['misses']} of {lp['planner_asked']} asks{seen('miss')}; "
+         f"{lp['partial_answers']} answered partial",
          "0",
          _verdict(lp["misses"] <= t["misses"])),
         (f"late ticks (> 1 ms) / skipped deadlines ({hz})",

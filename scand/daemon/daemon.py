@@ -158,6 +158,7 @@ class DaemonSummary:
     measured: int  # of those, measured (their probe pulse went out)
     not_measured: int  # of those, not measured (out of range, arm clamped, rejected, pulse lost)
     late_answers: int  # planner answers that came after their deadline (discarded)
+    partial_answers: int  # answers in time that were the planner's best when time ran out
     cut_offs: int  # times the planner was cut off
     events: Counter[str] = field(default_factory=Counter)  # events published, by kind
     path_done: bool = False  # the last path ended normally (not cut)
@@ -435,7 +436,8 @@ async def run_daemon(
             planner=name, wall_s=wall_s, cpu_s=cpu_s, loop=stats.summary(),
             steps=cycle.k + 1, measured=cycle.measured - stats.pulses_lost,
             not_measured=cycle.not_measured + stats.pulses_lost,
-            late_answers=runner.late_answers, cut_offs=runner.cut_offs, events=events,
+            late_answers=runner.late_answers, partial_answers=runner.partial,
+            cut_offs=runner.cut_offs, events=events,
             path_done=loop.last_path_end == "done",
             probe_count=None if probe_sim is None else probe_sim.count,
             table_theta_deg=None if table_sim is None else table_sim.encoder_deg(),

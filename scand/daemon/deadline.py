@@ -7,8 +7,12 @@ on the asyncio loop with ``asyncio.wait_for(asyncio.wrap_future(...), budget_s)`
 - the answer came in time: ``Answer(result, missed=False, error=None)``;
 - the budget passed: a *miss*, ``Answer(None, True, None)``; the planner goes on computing in
   its thread and its answer, when it comes, is discarded (counted as a late answer);
-- the previous call is still running (a late or hung planner): a miss at once, without
-  asking, so a hung planner never stalls the loop — exactly one miss per tick;
+- the previous step is still running (it ran late: a stall of the machine, a slow step):
+  the new step is queued behind it and waited for within its own budget as usual, so a step
+  that overran by a few ms costs one tick, not two; a queued step that has not started when
+  its budget passes is cancelled (it never runs) and counts as a miss, "still computing an
+  earlier step". A hung planner thus misses every tick (the wait is the budget, as for any
+  slow step) until it is cut off — exactly one miss per tick;
 - the planner raised: ``Answer(None, False, "raised TypeError: …")``;
 - after ``cutoff_after`` consecutive misses the planner is *cut off*: one ``cut_off`` event,
   and every later tick answers ``Answer(None, False, "cut off …")`` at once, so the caller uses
@@ -215,6 +219,7 @@ class PlannerRunner:
         self.isolate_maps = isolate_maps
         self.asked = 0  # steps handed to the planner
         self.answered = 0  # answers in time
+        self.partial = 0  # of those: the planner's best when its time ran out (partial)
         self.misses = 0  # ticks missed (deadline passed or still busy)
         self.busy_misses = 0  # of those: the planner was still busy with an earlier step
         self.errors = 0  # steps that raised
@@ -316,18 +321,22 @@ class PlannerRunner:
         if self.cut_off:
             return Answer(None, False, f"{self.name} cut off after {self.cutoff_after} "
                                        "consecutive misses (until the path ends)")
-        if self.busy:
-            self.busy_misses += 1
-            return self._missed(ctx, "still computing an earlier step")
-        job_ctx, gen = self._prepare(ctx)
+        # a step still running (late) or queued: this one is queued behind it, and waited for
+        # within its own budget (cancelled below if it never started)
+        budget_s = self.first_budget_s if self._first else self.budget_s
+        self._first = False
+        job_ctx, gen = self._prepare(ctx, budget_s)
+        before = self._last, self._last_step
         fut = self._worker.submit(self._step_job, job_ctx, gen)
         self._last = self._last_step = fut
         self.asked += 1
-        budget_s = self.first_budget_s if self._first else self.budget_s
-        self._first = False
         if budget_s is None:
             concurrent.futures.wait([fut])
         elif not _wait(fut, budget_s, poll):
+            if fut.cancel():  # it never started: an earlier step held the thread throughout
+                self._last, self._last_step = before  # that one is still what runs
+                self.busy_misses += 1
+                return self._missed(ctx, "still computing an earlier step")
             fut.add_done_callback(self._late)
             return self._missed(ctx, f"no answer within {budget_s * 1e3:.1f} ms")
         if (exc := fut.exception()) is not None:
@@ -336,7 +345,10 @@ class PlannerRunner:
             return Answer(None, False, f"raised {type(exc).__name__}: {exc}")
         self.answered += 1
         self.consecutive_misses = 0
-        return Answer(fut.result(), False, None)
+        result = fut.result()
+        if getattr(result, "partial", False):
+            self.partial += 1
+        return Answer(result, False, None)
 
     def _missed(self, ctx: StepContext, why: str) -> Answer:
         self.misses += 1
@@ -359,10 +371,15 @@ class PlannerRunner:
         if fut.exception() is not None:
             self._log.info("late planner step raised", error=repr(fut.exception()))
 
-    def _prepare(self, ctx: StepContext) -> tuple[StepContext, int]:
-        """Loop thread: the context the planner gets and the path generation it belongs to."""
-        ctx = dataclasses.replace(ctx, deadline_s=self.budget_s if self.budget_s is not None
-                                  else math.inf)
+    def _prepare(self, ctx: StepContext, budget_s: float | None
+                 ) -> tuple[StepContext, int]:
+        """Loop thread: the context the planner gets (its budget, and the instant its answer
+        is needed) and the path generation it belongs to."""
+        if budget_s is None:
+            ctx = dataclasses.replace(ctx, deadline_s=math.inf, answer_by=math.inf)
+        else:
+            ctx = dataclasses.replace(ctx, deadline_s=budget_s,
+                                      answer_by=time.perf_counter() + budget_s)
         maps = ctx.maps
         if not (self.isolate_maps and isinstance(maps, MapCache)):
             return ctx, -1

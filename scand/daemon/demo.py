@@ -411,7 +411,8 @@ def _print_summary(out: TextIO, result: DemoResult, cell: Cell) -> None:
         f"{s.measured} of {result.locations} locations measured, {s.not_measured} not measured"
         + (f", probe counted {s.probe_count}" if s.probe_count is not None else ""),
         f"  delays {len(delays)} ({delay_s:.2f} s), fallbacks {loop['fallbacks']}, "
-        f"misses {loop['misses']}, planner cut off {s.cut_offs}×, late ticks {loop['late']}, "
+        f"misses {loop['misses']}, partial answers {s.partial_answers}, planner cut off "
+        f"{s.cut_offs}×, late ticks {loop['late']}, "
         f"skipped {loop['skipped']}",
         f"  max |ω| {loop['max_omega_deg_s']:.2f} deg/s (limit "
         f"{math.degrees(cell.omega_max):g}), max |α| {loop['max_alpha_deg_s2']:.2f} deg/s² "

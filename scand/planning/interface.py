@@ -78,7 +78,12 @@ class StepContext:
     The table is at ``state`` while the probe measures location ``k``; the planner answers
     the motion from step ``k`` to ``k+1``. ``maps`` holds the locations received so far
     (``len(maps)`` of them; the path may still grow), ``path_complete`` says whether the
-    last one has arrived. ``deadline_s`` is the time the planner may use (``inf`` offline).
+    last one has arrived. ``deadline_s`` is the time the planner may use (``inf`` offline);
+    ``answer_by`` is the instant its answer is needed (s on ``time.perf_counter``'s clock;
+    ``inf`` offline). A planner that can improve an answer step by step may stop where it
+    is once ``answer_by`` is near (the step was delayed: its thread did not run) and answer
+    with the best it has, marked ``StepResult.partial``; past ``answer_by`` an answer is
+    discarded and the step counts as a deadline miss.
     """
 
     cell: Cell
@@ -87,6 +92,7 @@ class StepContext:
     state: TableState
     path_complete: bool = True
     deadline_s: float = math.inf
+    answer_by: float = math.inf
 
     @property
     def n_known(self) -> int:
@@ -101,11 +107,15 @@ class StepResult:
     Normally just ``alpha`` (rad/s²), applied from k to k+1 by eqs. 34–35. A *delayed*
     transition (rotate-when-out-of-range) instead names the state ``target`` the table is in
     at step k+1 and the ``delay`` (s) inserted before it; ``alpha`` is then 0 (SPEC section 3).
+    ``partial``: the planner's time ran out before it had searched all it would have, and
+    this is the best it had found (see ``StepContext.answer_by``); the answer is used as any
+    other, and counted.
     """
 
     alpha: float
     target: TableState | None = None
     delay: float = 0.0
+    partial: bool = False
 
     @property
     def delayed(self) -> bool:
