@@ -78,6 +78,22 @@ async def test_measure_run_returns_the_figures() -> None:
     assert z["accepted"]["max"] < 1e3  # within a second, however loaded the machine
 
 
+async def test_measure_run_with_the_generator_in_a_child_process() -> None:
+    """``--generator process``: the run ends when its ticks are done although the child
+    publishes until told to stop (it used to wait for the child for ever), and the child's
+    put stamps come back for the latencies."""
+    config = bench_loop.bench_config(load_config(None), RATE_HZ, "ray_shooting")
+    poses = generate("hold", steps=TICKS + 30, yaw=40.0)
+    f = await bench_loop.measure_run(config, ticks=TICKS, poses=poses, timeout_s=60.0,
+                                     generator_process=True)
+    assert f["generator"] == "process"
+    assert f["complete"]
+    assert f["ticks"] == TICKS
+    z = f["zenoh_ms"]["accepted"]
+    assert z["n"] > 0
+    assert 0.0 <= z["p50"] <= z["max"] < 1e3
+
+
 def test_bench_loop_is_registered() -> None:
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))

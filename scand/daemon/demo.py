@@ -306,8 +306,10 @@ async def drive(daemon_run: Any, generator: ScanGenerator, ready: asyncio.Event,
     feeder = asyncio.create_task(feed(), name=f"{name}-generator")
     helpers = [feeder, asyncio.create_task(watchdog(), name=f"{name}-watchdog")]
     try:
-        done, _ = await asyncio.wait([daemon, feeder], return_when=asyncio.FIRST_EXCEPTION)
-        if feeder in done and feeder.exception() is not None:
+        # until the daemon ends (the generator may publish on until it is told to stop, or
+        # finish before the daemon does), or the generator fails first
+        done, _ = await asyncio.wait([daemon, feeder], return_when=asyncio.FIRST_COMPLETED)
+        if daemon not in done and feeder.exception() is not None:
             stop.set()  # the generator failed: stop the daemon, raise below
         summary = await daemon
     finally:
