@@ -13,14 +13,12 @@ milliseconds). A scenario whose links fail before its fault is injected (a machi
 for the real-time loop) is run again, at most ATTEMPTS times; a failed check never is.
 
 The tests then check: the events (kind, link, a reason naming the cause); that the commanded
-table motion stays inside ω_max and α_max (``|Δω| ≤ α_max·Δt`` per tick) and brakes to rest,
+table motion stays inside ω_max and α_max (``|Δω| ≤ α_max·Δt`` per tick, but at a
+``table_found``, where it starts from the table's real state) and brakes to rest,
 and so do the setpoints the table received; that the real table comes to rest; and that every
 location scand accepted was measured or reported not measured. The scenarios run once per
 module (a fixture each, on a fresh event loop); docs/reliability.md ("Device links") lists the
 cases and names the tests.
-
-The tests marked ``xfail(strict=True)`` describe behaviour found wrong and left to the daemon's
-owner (each says what and why); they turn into failures once it is fixed, to be unmarked.
 """
 
 from __future__ import annotations
