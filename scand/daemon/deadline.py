@@ -74,7 +74,7 @@ _COMPUTE_SAMPLES = 10_000  # planner compute times kept (a ring)
 HANDOVER_MAX = 4096
 """Locations handed to the planner's mirror at one ask, at most."""
 
-POLL_S = 1e-3
+POLL_S = 5e-4
 """s, longest wait for the planner's answer between two calls of the caller's ``poll``."""
 
 

@@ -994,8 +994,11 @@ class Loop:
             cut_off = self.runner.cut_off
             if not cut_off:
                 self._prefetch_for_ask()
+                self._accept_arrivals()  # what came while the columns were computed
             answer = await self.runner.ask(ctx, self._accept_arrivals)
+            self._accept_arrivals()  # what came since the last poll of the wait
             out = cycle.finish(answer.answer, missed=answer.missed, error=answer.error)
+        self._accept_arrivals()  # what came while the commands were finished
         record = out.record
         if record["fallback"]:
             self.stats.fallbacks += 1
