@@ -990,14 +990,6 @@ def _stop_at(ctx: StepContext) -> float:
     return ctx.answer_by - min(STOP_MARGIN_S, STOP_MARGIN_SHARE * budget)
 
 
-def _in_range(maps: Maps, j: int, theta: float, window: PackedColumns | None = None) -> bool:
-    """Whether location ``j`` is reachable at ``theta`` (rad): from the map where the two rows
-    around ``theta`` and their outer neighbours are all reachable (:func:`_map_in_range`),
-    else exactly (``Maps.value_at``, an IK evaluation on a real map: only near the forbidden
-    area)."""
-    return _map_in_range(maps, j, theta, window) or maps.value_at(theta, j).valid
-
-
 def _map_in_range(maps: Maps, j: int, theta: float, window: PackedColumns | None = None
                   ) -> bool:
     """Whether the map alone shows location ``j`` reachable at ``theta`` (rad): the two rows

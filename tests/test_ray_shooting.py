@@ -19,7 +19,6 @@ from plugins.ray_shooting import (
     REPLAY,
     CostToGo,
     RayShooting,
-    _in_range,
     _map_in_range,
     acceleration_set,
     benchmark_map,
@@ -733,8 +732,12 @@ def test_range_check_through_the_planners_columns() -> None:
     assert planner.shoot(StepContext(CELL, maps, 95, TableState(0.0, 0.0))) is not None
     window = planner._window
     assert window is not None
+    seen = set()
     for theta in np.deg2rad(np.arange(-60.0, 60.0, 0.37)):
-        assert _in_range(maps, 100, float(theta), window) == _in_range(maps, 100, float(theta))
+        through = _map_in_range(maps, 100, float(theta), window)
+        assert through == _map_in_range(maps, 100, float(theta))
+        seen.add(through)
+    assert seen == {True, False}  # both sides of the wall's edge were checked
 
 
 def planutil_random_map(n: int, seed: int) -> GridMaps:

@@ -217,7 +217,7 @@ class PlannerRunner:
         self.cutoff_after = cutoff_after
         self.name = name or str(getattr(planner, "name", type(planner).__name__))
         self.isolate_maps = isolate_maps
-        self.asked = 0  # steps handed to the planner
+        self.asked = 0  # steps asked for (queued to the planner; cancelled ones included)
         self.answered = 0  # answers in time
         self.partial = 0  # of those: the planner's best when its time ran out (partial)
         self.misses = 0  # ticks missed (deadline passed or still busy)
