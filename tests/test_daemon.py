@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, ClassVar
@@ -36,6 +36,8 @@ from scand.patterns import generate, to_locations
 from scand.planning.fallback import rotate_out_of_range
 from scand.planning.interface import StepContext, StepResult, TableState
 from scand.toolpath import Location
+
+pytestmark = pytest.mark.usefixtures("no_leaked_threads")
 
 RATE_HZ = 25.0  # ticks per second in these tests
 STEPS = 50  # locations of the test paths
@@ -64,20 +66,6 @@ reconnect_max_s = 0.5
 def hold_path(path_id: str, dt: float, steps: int = STEPS) -> list[Location]:
     """Eq. 12's pose turned by 40° about the table axis (reachable at θ = 0), held still."""
     return to_locations(generate("hold", steps=steps, yaw=40.0), path_id=path_id, dt=dt)
-
-
-@pytest.fixture(autouse=True)
-async def _no_leaks() -> AsyncIterator[None]:
-    before = set(threading.enumerate())
-    yield
-    await asyncio.sleep(0)
-    me = asyncio.current_task()
-    leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
-    assert not leaked, f"tasks left running: {leaked}"
-    deadline = time.monotonic() + 2.0
-    while (extra := set(threading.enumerate()) - before) and time.monotonic() < deadline:
-        await asyncio.sleep(0.02)
-    assert not extra, f"threads left running: {extra}"
 
 
 class Scan:

@@ -23,7 +23,7 @@ import asyncio
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -238,19 +238,6 @@ class Monitor:
             return {k for k, _ in self.samples}
 
 
-@pytest.fixture
-async def no_leaks() -> AsyncIterator[None]:
-    """Fail a test that leaves a task or a thread (Zenoh's callback threads included)."""
-    before = set(threading.enumerate())
-    yield
-    await asyncio.sleep(0)
-    me = asyncio.current_task()
-    leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
-    assert not leaked, f"tasks left running: {leaked}"
-    deadline = time.monotonic() + 5.0
-    while (extra := set(threading.enumerate()) - before) and time.monotonic() < deadline:
-        await asyncio.sleep(0.02)
-    assert not extra, f"threads left running: {extra}"
 
 
 @dataclass
@@ -320,7 +307,7 @@ async def run_plant(specs: Sequence[CellSpec]) -> Plant:
 # ------------------------------------------------------------------------ tests
 
 
-@pytest.mark.usefixtures("no_leaks")
+@pytest.mark.usefixtures("no_leaked_threads")
 async def test_two_cells_on_one_router_each_run_their_own_path_and_plans() -> None:
     plant = await run_plant(CELLS)
     a, b = plant.runs
