@@ -227,19 +227,23 @@ async def test_samples_arriving_while_stopping_are_reported_not_run() -> None:
 
 
 class Released:
-    """A planner blocked until ``release`` is set."""
+    """A planner whose steps block until ``release`` is set; with ``once_each``, every step
+    waits for a release of its own (``release`` is cleared as the step passes)."""
 
     name: ClassVar[str] = "released"
     description: ClassVar[str] = "test planner blocked until released"
 
-    def __init__(self) -> None:
+    def __init__(self, *, once_each: bool = False) -> None:
         self.release = threading.Event()
+        self.once_each = once_each
 
     def reset(self, state: TableState) -> None:
         pass
 
     def step(self, ctx: StepContext) -> StepResult:
         assert self.release.wait(WAIT_S), "never released"
+        if self.once_each:
+            self.release.clear()
         return rotate_out_of_range(ctx)
 
 
@@ -335,27 +339,9 @@ async def test_drain_sees_an_admitted_sample_without_a_turn_of_the_event_loop() 
         bus.set_listener(None)
 
 
-class Blocking:
-    """A planner whose every step blocks until the test sets ``release`` (then clears it)."""
-
-    name: ClassVar[str] = "blocking"
-    description: ClassVar[str] = "test planner blocked at every step until released"
-
-    def __init__(self) -> None:
-        self.release = threading.Event()
-
-    def reset(self, state: TableState) -> None:
-        pass
-
-    def step(self, ctx: StepContext) -> StepResult:
-        assert self.release.wait(WAIT_S), "never released"
-        self.release.clear()
-        return rotate_out_of_range(ctx)
-
-
 async def test_a_paths_first_step_has_the_longer_budget() -> None:
     cell = _cell()
-    planner = Blocking()
+    planner = Released(once_each=True)
     runner = PlannerRunner(planner, 0.005, first_budget_s=WAIT_S, name="blocking")
     ctx = _context(cell)
 
