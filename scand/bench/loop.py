@@ -11,8 +11,10 @@ three device simulators and a real Zenoh scan-path generator on a second session
 demo sets them up (:mod:`scand.daemon.demo`), on a long built-in pattern (``steps`` = the
 ticks measured, plus a margin, so the path lasts the whole measurement). The generator puts
 one location a Δt, three ahead, each at a random phase of its Δt slot (``--phase fixed``:
-the demo's fixed schedule, which locks onto one phase of the tick), on the daemon's event
-loop as in the demo (``--generator process``: in a child process). The measured window
+the demo's fixed schedule, which locks onto one phase of the tick), from a child process as a
+real generator would (``--generator inline``: on the daemon's event loop, as in the demo,
+where a put can only come while that loop runs, so never while the loop is busy: an
+optimistic measure of put → accepted). The measured window
 starts at the path's ``path_start`` (after the generator's session opened and matched) and
 is ``ticks`` ticks long. The figures are read from the loop's own :class:`LoopStats` (its
 jitter and command-spread rings, its counters) and the planner runner's counters; the CPU
@@ -99,10 +101,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="planner plugin (default ray_shooting, with the config's options)")
     parser.add_argument("--pattern", default=DEFAULT_PATTERN,
                         help=f"built-in scan pattern (default {DEFAULT_PATTERN})")
-    parser.add_argument("--generator", choices=("inline", "process"), default="inline",
-                        help="where the scan-path generator runs: on the daemon's event loop "
-                             "as in the demo (default), or in a child process (its puts then "
-                             "do not wait for this process's loop and GIL)")
+    parser.add_argument("--generator", choices=("inline", "process"), default="process",
+                        help="where the scan-path generator runs: in a child process, free "
+                             "to use any core, as a real generator is (default: its puts "
+                             "come whatever the daemon is doing), or on the daemon's event "
+                             "loop as in the demo (its puts then only come while the "
+                             "daemon's event loop runs, never while the loop is busy)")
     parser.add_argument("--phase", choices=("random", "fixed"), default="random",
                         help="when the generator puts each location: at a random phase of "
                              "its Δt slot (default: a generator with a clock of its own), or "
