@@ -37,9 +37,11 @@ it). The loop takes samples as they arrive (the bus's listener, and the clock's 
 holds the thread before a deadline), so put → accepted is the issue's "in the planner's
 window"; "queued → accepted" is the loop's own share of it.
 
-Everything runs in one process. By default (``--pin process``) it is pinned to one CPU
-(``--cpu``, default the first it may use): the simulators, the generator, both Zenoh
-sessions and the planner's thread share that CPU with the loop, so the CPU figure is an
+The daemon, the simulators and (with ``--generator inline``) the generator run in this
+process; by default the generator is a child process free to use any core. By default
+(``--pin process``) this process is pinned to one CPU (``--cpu``, default the first it may
+use): the simulators, its Zenoh sessions and the planner's thread share that CPU with the
+loop, so the CPU figure is an
 upper bound for the daemon alone, under the scheduling the shipped configuration asks
 for (``--realtime-priority``, default ``DEFAULT_REALTIME_PRIORITY``: normal scheduling).
 ``--pin threads`` pins only the daemon's loop and planner threads (``daemon.cpu``), with
@@ -759,10 +761,13 @@ def run(args: argparse.Namespace) -> int:
     figures["pin"] = args.pin
     lp = figures["loop"]
     p = lp["planner"]
-    where = ("the process pinned to CPU {cpu}" if cpu is not None else
-             "nothing pinned" if threads_cpu < 0 else
-             f"the loop and planner threads pinned to CPU {threads_cpu}")
-    where = where.format(cpu=cpu) + f"; {lp['scheduling']}"
+    if cpu is not None:
+        where = f"the process pinned to CPU {cpu}"
+    elif threads_cpu >= 0:
+        where = f"the loop and planner threads pinned to CPU {threads_cpu}"
+    else:
+        where = "nothing pinned"
+    where += f"; {lp['scheduling']}"
     print(f"scand bench loop — {figures['machine']}, {where}")
     print(f"planner {p['name']} (p = {p['lookahead']}, {p['accelerations']} accelerations, "
           f"budget {lp['budget_ms']:g} ms); pattern {lp['pattern']} with {lp['locations']} "

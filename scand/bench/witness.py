@@ -6,11 +6,11 @@ the machine's: a virtual CPU the host does not run, or a CPU busy with something
 than this process, stops every thread on it. The witness runs one child process per CPU,
 pinned to it, at SCHED_FIFO 90 where that is permitted (above anything scand asks for, so
 scand's threads never delay it; else at the normal scheduler, which the figures say), each
-looping on ``time.sleep(SLEEP_S)`` and noting each wake-up more than ``GAP_S`` after the
-previous one: that CPU ran nothing of the witness for that long. The children cost a few
-few hundred short wake-ups a second per CPU, well under 1 % of a CPU; they preempt
-whatever runs there, so the benchmark's own figures are measured with them (``--no-witness``
-to compare).
+sleeping ``SLEEP_S`` at a time (a select on its stdin, which also tells it to stop) and
+noting each wake-up more than ``GAP_S`` after the previous one: that CPU ran nothing of the
+witness for that long. The children cost a few hundred short wake-ups a second per CPU,
+well under 1 % of a CPU; they preempt whatever runs there, so the benchmark's own figures
+are measured with them (``--no-witness`` to compare).
 
 Times are ``time.monotonic`` (CLOCK_MONOTONIC, the base of ``time.perf_counter`` on Linux
 too, so they compare with the loop's clock). Linux only: elsewhere :meth:`StallWitness.start`

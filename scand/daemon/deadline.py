@@ -1,8 +1,8 @@
 """Asking the planner within a deadline: one worker thread, misses, late answers, cut-off.
 
 :class:`PlannerRunner` runs ``planner.step(ctx)`` in ONE dedicated worker thread (a daemon
-thread, so a planner that never returns cannot keep the process alive) and awaits the answer
-on the asyncio loop with ``asyncio.wait_for(asyncio.wrap_future(...), budget_s)``:
+thread, so a planner that never returns cannot keep the process alive) and waits for the
+answer at most the budget, blocking the calling thread (:meth:`PlannerRunner.ask`):
 
 - the answer came in time: ``Answer(result, missed=False, error=None)``;
 - the budget passed: a *miss*, ``Answer(None, True, None)``; the planner goes on computing in
