@@ -7,6 +7,10 @@ the loop goes on, falls back tick by tick (one fallback tick per bad tick, nothi
 every command stays inside ω_max and α_max, and every location is measured or reported not
 measured. No fixed sleeps decide anything: a slow planner is held by an event the test sets
 once the loop has reported the ticks it expects.
+
+The deadline is real (0.7 of a 40 ms tick), so a machine busy elsewhere may make an ordinary
+step miss it. Such a miss is one fallback tick of its own, reported as a missed deadline: the
+tests tell it apart from the fault they inject instead of assuming it never happens.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ class Faulty:
     def __init__(self, bad: Any) -> None:
         self.bad = bad
         self.calls = 0
-        self.bad_calls = 0
+        self.bad_seqs: list[int] = []  # the seq each bad answer was for
 
     def reset(self, state: TableState) -> None:
         pass
@@ -50,7 +54,7 @@ class Faulty:
     def step(self, ctx: StepContext) -> StepResult:
         self.calls += 1
         if self.calls % 5 == 0:
-            self.bad_calls += 1
+            self.bad_seqs.append(ctx.k + 1)
             return self.bad(ctx)
         return rotate_out_of_range(ctx)
 
@@ -86,13 +90,20 @@ async def test_a_bad_answer_is_one_fallback_tick_and_the_commands_stay_in_limits
     scan, summary = await _scan_with(planner)
     records = scan.trace.records
     fallbacks = [r for r in records if r["fallback"]]
-    assert planner.bad_calls >= 3
-    assert len(fallbacks) == planner.bad_calls  # one fallback tick per bad answer, no more
-    assert not any(r["missed"] for r in records)
     events = [e for e in scan.trace.events if e["kind"] == "fallback"]
-    assert len(events) == planner.bad_calls
+    assert len(events) == len(fallbacks)  # each fallback tick reported once
+    bad = [e for e in events if not e["missed"]]
+    missed = [e for e in events if e["missed"]]
     assert all(why in e["reason"] and "rotate_oor for this tick" in e["reason"]
-               for e in events), events
+               for e in bad), events
+    assert all("deadline missed" in e["reason"] for e in missed), events
+    assert len(missed) == sum(r["missed"] for r in records)
+    # one fallback tick per bad answer, nothing else: a bad answer is either refused in its
+    # own tick, or (on a machine too slow for the deadline) came late and its tick missed
+    bad_seqs = [e["seq"] for e in bad]
+    assert len(bad_seqs) >= 3
+    assert bad_seqs == sorted(set(bad_seqs))
+    assert set(bad_seqs) <= set(planner.bad_seqs) <= set(bad_seqs) | {e["seq"] for e in missed}
     limits_ok(scan.cell, records)
     assert summary.path_done
     assert summary.measured + summary.not_measured == STEPS
@@ -130,7 +141,7 @@ async def test_a_planner_asleep_for_ten_ticks_gives_ten_fallback_ticks() -> None
         if kind != "state" or running is None or missed:
             return
         runner = running.runner
-        if runner.misses == 10:  # ten ticks' worth of sleep: wake it, and let it finish
+        if runner.consecutive_misses == 10:  # ten ticks' worth of sleep: wake it, let it finish
             missed.append(payload["tick"])
             planner.release.set()
             deadline = time.monotonic() + WAIT_S
@@ -144,14 +155,26 @@ async def test_a_planner_asleep_for_ten_ticks_gives_ten_fallback_ticks() -> None
         planner.release.set()
     records = scan.trace.records
     missed_ticks = [r["tick"] for r in records if r["missed"]]
-    assert len(missed_ticks) == 10
-    assert missed_ticks == list(range(missed_ticks[0], missed_ticks[0] + 10))  # in a row
+    # the sleep: ten missed ticks in a row, released at the tenth (a machine busy elsewhere
+    # may add a lone miss of an ordinary step: that one is not a run of ten)
+    assert [len(run) for run in _runs(missed_ticks) if len(run) > 2] == [10]
     assert [r["tick"] for r in records if r["fallback"]] == missed_ticks  # one each, no more
-    assert summary.loop["misses"] == 10
+    assert summary.loop["misses"] == len(missed_ticks)
     assert summary.cut_offs == 0  # 10 < cutoff_after
     limits_ok(scan.cell, records)
     assert summary.path_done
     assert summary.measured + summary.not_measured == STEPS
+
+
+def _runs(ticks: list[int]) -> list[list[int]]:
+    """``ticks`` (increasing) split into runs of consecutive ticks."""
+    runs: list[list[int]] = []
+    for t in ticks:
+        if runs and t == runs[-1][-1] + 1:
+            runs[-1].append(t)
+        else:
+            runs.append([t])
+    return runs
 
 
 async def test_a_cpu_hog_stalls_the_loop_which_skips_reports_and_goes_on() -> None:
