@@ -98,6 +98,8 @@ Row4 = tuple[float, float, float, float]
 Matrix4 = tuple[Row4, Row4, Row4, Row4]
 
 N_JOINTS = 6
+MAX_WAKEUP_LATENCY_US = 1_000_000
+"""µs, the longest ``daemon.wakeup_latency_us`` (a longer one asks for nothing useful)."""
 _JOINT_BOUND_DEG = 720.0  # |lo|, |hi|, |lo + offset|, |hi + offset| stay within two turns
 _OFFSET_BOUND_DEG = 360.0
 _RIGID_TOL = 1e-6  # max|RᵀR − I| of the tool rotation, as for toolpath locations
@@ -402,6 +404,9 @@ class DaemonConfig(_Section, kw_only=True):
     # else 2–99); a request: refused, the daemon runs on and says so (docs/daemon.md)
     realtime_priority: int = 0
     cpu: int = -1  # CPU the loop and planner threads run on (-1: any)
+    # µs, longest CPU wake-up latency asked of the kernel while the daemon runs (a PM QoS
+    # request; 0: idle CPUs poll); -1: leave power management as it is (docs/daemon.md)
+    wakeup_latency_us: int = -1
 
 
 class RobotLinkConfig(_Section, kw_only=True):
@@ -1013,6 +1018,9 @@ def _daemon_problems(d: DaemonConfig, p: str = "daemon") -> Problems:
                f"priority in 2–99 (the planner runs one below), got {d.realtime_priority}")
     if d.cpu < -1:
         yield f"{p}.cpu", f"must be a CPU number ≥ 0, or -1 for any CPU, got {d.cpu}"
+    if not -1 <= d.wakeup_latency_us <= MAX_WAKEUP_LATENCY_US:
+        yield (f"{p}.wakeup_latency_us", "must be -1 (leave power management as it is) or a "
+               f"latency in 0–{MAX_WAKEUP_LATENCY_US} µs, got {d.wakeup_latency_us}")
 
 
 def _devices_problems(dev: DevicesConfig, cell: CellConfig, p: str = "devices") -> Problems:

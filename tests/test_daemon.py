@@ -25,7 +25,7 @@ import msgspec
 import pytest
 import structlog
 import zenoh
-from test_realtime import needs_fifo
+from test_realtime import has_pm_qos, needs_fifo, read_target_us
 
 from scand.cell import Cell
 from scand.config import Config, loads_config
@@ -266,6 +266,32 @@ async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs(
     # the test's thread (the daemon's loop) is given back as it was
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert os.sched_getaffinity(0) == allowed
+
+
+@has_pm_qos
+async def test_the_cpu_wakeup_latency_is_held_while_the_daemon_runs() -> None:
+    config = make_config()
+    config = msgspec.structs.replace(config, daemon=msgspec.structs.replace(
+        config.daemon, wakeup_latency_us=0))
+    scan = Scan(config, stop_when=done)
+    before = read_target_us()
+    during: list[int] = []
+    base_on_ready = scan.on_ready
+
+    def on_ready(running: Running) -> None:
+        base_on_ready(running)
+        during.append(read_target_us())
+
+    scan.on_ready = on_ready  # type: ignore[method-assign]
+    path = hold_path("wakeup", scan.cell.dt)
+    summary = await scan.run(lambda g: publish(g, path),
+                             robot_q0_rad=start_pose(scan.cell,
+                                                     generate("hold", steps=1, yaw=40.0)))
+    assert summary.path_done
+    assert during == [0]  # held from the start of the loop …
+    started = next(e for e in scan.trace.events if e.get("kind") == "started")
+    assert started["scheduling"].endswith(", CPU wake-up latency ≤ 0 µs")
+    assert read_target_us() == before  # … and given back when the daemon returns
 
 
 async def test_robot_link_dropped_mid_scan_cuts_the_path_and_goes_on() -> None:

@@ -348,7 +348,7 @@ async def test_a_paths_first_step_has_the_longer_budget() -> None:
     def release_after(n: int) -> Callable[[], None]:
         polls = 0
 
-        def poll() -> None:  # polls come at least 1 ms apart: n polls ≥ n ms of waiting
+        def poll() -> None:  # polls come at least POLL_S (0.5 ms) apart: n polls ≥ n/2 ms
             nonlocal polls
             polls += 1
             if polls == n:
@@ -356,7 +356,7 @@ async def test_a_paths_first_step_has_the_longer_budget() -> None:
         return poll
 
     try:
-        first = await runner.ask(ctx, release_after(20))  # 20 ms: over 5 ms, within first
+        first = await runner.ask(ctx, release_after(20))  # ≥ 10 ms: over 5, within first
         assert not first.missed
         assert first.answer is not None
         second = await runner.ask(ctx, release_after(20))  # the same wait, now a miss

@@ -5,10 +5,12 @@ said, and nothing changes."""
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -156,3 +158,92 @@ def test_describe_says_what_each_thread_got() -> None:
     assert realtime.describe(loop, planner) == ("loop SCHED_FIFO 30 on CPU 1, planner "
                                                 "SCHED_FIFO 29 on CPU 1")
     assert realtime.describe(realtime.Promotion(), None) == "loop normal scheduling"
+
+
+# ------------------------------------------------------------------ CPU wake-up latency
+
+DEVICE = realtime.CPU_LATENCY_DEVICE
+has_pm_qos = pytest.mark.skipif(not (os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)),
+                                reason=f"{DEVICE} missing or not writable here")
+
+
+def read_target_us() -> int:
+    """The kernel's current CPU wake-up latency target (µs): the strictest request held."""
+    fd = os.open(DEVICE, os.O_RDONLY)
+    try:
+        return int(struct.unpack("=i", os.read(fd, 4))[0])
+    finally:
+        os.close(fd)
+
+
+def test_a_wakeup_latency_request_is_written_and_held_until_released(tmp_path: Path) -> None:
+    device = tmp_path / "cpu_dma_latency"
+    device.write_bytes(b"")
+    held = realtime.hold_wakeup_latency(25, str(device))
+    assert (held.latency_us, held.refused) == (25, [])
+    assert device.read_bytes() == struct.pack("=i", 25)  # the kernel's binary form
+    fd = held._fd
+    assert fd is not None
+    os.fstat(fd)  # still open: the request holds
+    held.release()
+    held.release()  # idempotent
+    assert held.latency_us is None
+    with pytest.raises(OSError, match="Bad file descriptor"):  # closed: the request ended
+        os.fstat(fd)
+
+
+def test_no_wakeup_latency_asked_touches_nothing(tmp_path: Path) -> None:
+    held = realtime.hold_wakeup_latency(-1, str(tmp_path / "absent"))
+    assert (held.latency_us, held.refused) == (None, [])
+    assert not (tmp_path / "absent").exists()
+
+
+def test_a_missing_pm_qos_device_is_a_refusal_not_an_error(tmp_path: Path) -> None:
+    held = realtime.hold_wakeup_latency(0, str(tmp_path / "absent"))
+    assert held.latency_us is None
+    assert held.refused == ["CPU wake-up latency ≤ 0 µs: no such file or directory (this "
+                            "kernel has no PM QoS device)"]
+
+
+@pytest.mark.parametrize("latency_us", [-2, realtime.MAX_WAKEUP_LATENCY_US + 1])
+def test_a_wakeup_latency_out_of_range_is_an_error(latency_us: int) -> None:
+    with pytest.raises(ValueError, match="latency_us must be -1"):
+        realtime.hold_wakeup_latency(latency_us)
+
+
+@has_pm_qos
+def test_the_kernel_keeps_the_strictest_request_while_it_is_held() -> None:
+    before = read_target_us()
+    held = realtime.hold_wakeup_latency(0)
+    try:
+        assert held.latency_us == 0
+        assert read_target_us() == 0
+    finally:
+        held.release()
+    assert read_target_us() == before
+
+
+@linux_only
+@pytest.mark.skipif(not os.path.exists(DEVICE) or not hasattr(os, "geteuid")
+                    or os.geteuid() != 0, reason="dropping to an unprivileged user needs root")
+def test_a_wakeup_latency_refused_for_the_user_says_how_to_grant_it() -> None:
+    code = (
+        "import os\n"
+        "from scand.daemon import realtime\n"
+        "os.setgid(65534); os.setuid(65534)\n"
+        "held = realtime.hold_wakeup_latency(0)\n"
+        "print(held.latency_us)\n"
+        "print(held.refused[0])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.splitlines()
+    assert out[0] == "None"
+    assert out[1].startswith("CPU wake-up latency ≤ 0 µs: not permitted (grant write access")
+
+
+def test_describe_names_the_wakeup_latency_held() -> None:
+    held = realtime.WakeupLatency(latency_us=0)
+    assert realtime.describe(realtime.Promotion(), None, held) == (
+        "loop normal scheduling, CPU wake-up latency ≤ 0 µs")
+    assert realtime.describe(realtime.Promotion(), None, realtime.WakeupLatency()) == (
+        "loop normal scheduling")

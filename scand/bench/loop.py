@@ -48,6 +48,9 @@ for (``--realtime-priority``, default ``DEFAULT_REALTIME_PRIORITY``: normal sche
 Zenoh's threads free on the others; with ``--realtime-priority N`` the two run under
 SCHED_FIFO (:mod:`scand.daemon.realtime`; where that is refused the figures are those of
 normal scheduling and the first line says so). ``--pin none`` pins nothing.
+``--wakeup-latency-us N`` has the daemon hold a PM QoS request that keeps the machine's
+CPUs out of idle states slower than N µs to leave (``daemon.wakeup_latency_us``; off as
+shipped).
 """
 
 from __future__ import annotations
@@ -121,6 +124,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="daemon.realtime_priority: SCHED_FIFO priority of the loop (the "
                              f"planner one below; default {DEFAULT_REALTIME_PRIORITY}, as "
                              "etc/scand.toml ships; 0: normal scheduling)")
+    parser.add_argument("--wakeup-latency-us", type=int, default=-1,
+                        help="daemon.wakeup_latency_us: the CPU wake-up latency the daemon "
+                             "asks the kernel for while it runs (µs; 0: idle CPUs poll; "
+                             "default -1, as etc/scand.toml ships: power management left "
+                             "as it is)")
     parser.add_argument("--no-witness", dest="witness", action="store_false",
                         help="do not run the stall witness (scand.bench.witness: one tiny "
                              "process per CPU noting when the machine ran nothing of it)")
@@ -133,17 +141,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def bench_config(config: Any, rate_hz: float, planner: str, *, cpu: int = -1,
-                 realtime_priority: int = 0) -> Any:
+                 realtime_priority: int = 0, wakeup_latency_us: int = -1) -> Any:
     """``config`` at ``rate_hz`` with ``planner``, Zenoh listening on a free loopback port,
     the loop and planner threads on ``cpu`` (-1: any) at SCHED_FIFO ``realtime_priority``
-    (0: normal scheduling)."""
+    (0: normal scheduling), the CPUs' wake-up latency held at ``wakeup_latency_us`` (µs; -1:
+    not asked)."""
     from scand.daemon.demo import demo_config
 
     config = demo_config(config, rate_hz=rate_hz, planner=planner)
     zenoh = msgspec.structs.replace(config.zenoh, listen=(f"tcp/127.0.0.1:{free_loopback_port()}",),
                                     connect=())
     daemon = msgspec.structs.replace(config.daemon, cpu=cpu,
-                                     realtime_priority=realtime_priority)
+                                     realtime_priority=realtime_priority,
+                                     wakeup_latency_us=wakeup_latency_us)
     return msgspec.structs.replace(config, zenoh=zenoh, daemon=daemon)
 
 
@@ -596,7 +606,8 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
 def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds: float,
             cpu_rate_hz: float, planner: str, pattern: str,
             generator_process: bool = False, random_phase: bool = True, cpu: int = -1,
-            realtime_priority: int = 0, witness: Any = None) -> dict[str, Any]:
+            realtime_priority: int = 0, wakeup_latency_us: int = -1,
+            witness: Any = None) -> dict[str, Any]:
     """Both parts: the loop at ``rate_hz`` for ``ticks`` ticks, then the CPU part at
     ``cpu_rate_hz`` for ``cpu_seconds`` (skipped at 0); the daemon's threads on ``cpu`` at
     ``realtime_priority`` (:func:`bench_config`). ``witness``: a started
@@ -606,7 +617,8 @@ def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds:
 
     base = load_config(config_path)
     figures: dict[str, Any] = {"machine": machine_line(), "targets": TARGETS}
-    sched = {"cpu": cpu, "realtime_priority": realtime_priority}
+    sched = {"cpu": cpu, "realtime_priority": realtime_priority,
+             "wakeup_latency_us": wakeup_latency_us}
     loop_cfg = bench_config(base, rate_hz, planner, **sched)
     kw = {"pattern": pattern, "generator_process": generator_process,
           "random_phase": random_phase}
@@ -753,7 +765,8 @@ def run(args: argparse.Namespace) -> int:
                           planner=args.planner, pattern=args.pattern,
                           generator_process=args.generator == "process",
                           random_phase=args.phase == "random", cpu=threads_cpu,
-                          realtime_priority=args.realtime_priority, witness=witness)
+                          realtime_priority=args.realtime_priority,
+                          wakeup_latency_us=args.wakeup_latency_us, witness=witness)
     finally:
         if witness is not None and witness.running:  # measure() failed before stopping it
             witness.stop()

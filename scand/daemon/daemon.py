@@ -408,8 +408,11 @@ async def run_daemon(
         rt_loop = realtime.promote(dcfg.realtime_priority, dcfg.cpu)
         stack.callback(realtime.restore, rt_loop)
         rt_planner = runner.promote(max(0, dcfg.realtime_priority - 1), dcfg.cpu)
-        refused = "; ".join(rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused])
-        scheduling = realtime.describe(rt_loop, rt_planner)
+        wakeup = realtime.hold_wakeup_latency(dcfg.wakeup_latency_us)
+        stack.callback(wakeup.release)
+        refused = "; ".join(rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused]
+                            + wakeup.refused)
+        scheduling = realtime.describe(rt_loop, rt_planner, wakeup)
         if refused:
             log.warning("real-time scheduling refused: running on without it", refused=refused)
             scheduling += f" (refused: {refused})"

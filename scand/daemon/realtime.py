@@ -1,4 +1,5 @@
-"""Real-time scheduling of the daemon's two time-critical threads: the loop and the planner.
+"""Real-time scheduling of the daemon's two time-critical threads (the loop and the planner),
+and the CPUs' wake-up latency.
 
 The loop thread and the planner's worker thread share one interpreter lock, so they are run
 as one real-time pair (docs/daemon.md, "Scheduling"; the figures are in docs/benchmarks.md):
@@ -13,22 +14,38 @@ as one real-time pair (docs/daemon.md, "Scheduling"; the figures are in docs/ben
   so a hand-over of the interpreter lock between them never has to wake another CPU, and
   threads started earlier (Zenoh's, which take samples off the network) keep the others.
 
-Both are requests: where the process may not have them (no ``CAP_SYS_NICE`` and no
+A third request concerns the whole machine: **CPU wake-up latency** (``latency_us`` ≥ 0; -1
+leaves the machine's power management as it is), a PM QoS request held on
+``/dev/cpu_dma_latency`` for as long as the daemon runs (:func:`hold_wakeup_latency`). The
+kernel then keeps every CPU out of idle states that take longer than that to leave (0: idle
+CPUs poll instead of halting), so a thread woken by a sample, an answer or a deadline runs
+at once instead of after a CPU's (or a virtual CPU's) wake-up. The price is power: idle CPUs
+stay awake.
+
+All three are requests: where the process may not have them (no ``CAP_SYS_NICE`` and no
 ``RLIMIT_RTPRIO`` as high, as systemd's ``LimitRTPRIO=`` gives; a CPU that is not there or
-not allowed), :func:`promote` changes nothing it was refused and says why in plain words,
-and the daemon runs on under the normal scheduler. Linux only; elsewhere every request is
-refused with that reason.
+not allowed; no write access to the PM QoS device, which is root's unless a udev rule
+grants it), :func:`promote` and :func:`hold_wakeup_latency` change nothing they were refused
+and say why in plain words, and the daemon runs on without it. Linux only; elsewhere every
+request is refused with that reason.
 """
 
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass, field
 
-__all__ = ["MAX_PRIORITY", "Promotion", "describe", "promote", "restore"]
+from scand.config import MAX_WAKEUP_LATENCY_US
+
+__all__ = ["CPU_LATENCY_DEVICE", "MAX_PRIORITY", "MAX_WAKEUP_LATENCY_US", "Promotion",
+           "WakeupLatency", "describe", "hold_wakeup_latency", "promote", "restore"]
 
 MAX_PRIORITY = 99
 """Highest SCHED_FIFO priority Linux has."""
+
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+"""Linux's PM QoS device for the CPU wake-up latency: a request holds while its file is open."""
 
 
 @dataclass
@@ -91,7 +108,54 @@ def restore(done: Promotion) -> None:
         done._affinity, done.cpu = None, None
 
 
-def describe(loop: Promotion, planner: Promotion | None) -> str:
+@dataclass
+class WakeupLatency:
+    """A PM QoS CPU wake-up latency request (:func:`hold_wakeup_latency`); :meth:`release`
+    ends it (closing the file is what ends it, so it also ends with the process)."""
+
+    latency_us: int | None = None  # µs, the latency held (None: none held)
+    refused: list[str] = field(default_factory=list)  # what was asked and refused, and why
+    _fd: int | None = None
+
+    def release(self) -> None:
+        """End the request (idempotent)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd, self.latency_us = None, None
+
+
+def hold_wakeup_latency(latency_us: int, device: str = CPU_LATENCY_DEVICE) -> WakeupLatency:
+    """Ask the kernel to keep every CPU's wake-up latency at most ``latency_us`` µs (-1: ask
+    nothing) until :meth:`WakeupLatency.release`: the value is written to ``device`` as a
+    32-bit integer and the file is kept open. Never raises for a refusal (no such device,
+    not permitted): the returned request says why in ``refused``."""
+    if not -1 <= latency_us <= MAX_WAKEUP_LATENCY_US:
+        raise ValueError(f"latency_us must be -1 (none) or 0–{MAX_WAKEUP_LATENCY_US} µs, "
+                         f"got {latency_us}")
+    held = WakeupLatency()
+    if latency_us < 0:
+        return held
+    what = f"CPU wake-up latency ≤ {latency_us} µs"
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        grant = (f"grant write access to {device} to the service's user, and allow the "
+                 "device in the systemd unit" if isinstance(exc, PermissionError) else
+                 "this kernel has no PM QoS device")
+        held.refused.append(f"{what}: {_why(exc)} ({grant})")
+        return held
+    try:
+        os.write(fd, struct.pack("=i", latency_us))
+    except OSError as exc:
+        os.close(fd)
+        held.refused.append(f"{what}: {_why(exc)}")
+        return held
+    held.latency_us, held._fd = latency_us, fd
+    return held
+
+
+def describe(loop: Promotion, planner: Promotion | None,
+             wakeup: WakeupLatency | None = None) -> str:
     """One phrase for the ``started`` event: how the two threads are scheduled."""
     parts = []
     for who, p in (("loop", loop), ("planner", planner)):
@@ -101,6 +165,8 @@ def describe(loop: Promotion, planner: Promotion | None) -> str:
         if p.cpu is not None:
             how += f" on CPU {p.cpu}"
         parts.append(f"{who} {how}")
+    if wakeup is not None and wakeup.latency_us is not None:
+        parts.append(f"CPU wake-up latency ≤ {wakeup.latency_us} µs")
     return ", ".join(parts)
 
 
