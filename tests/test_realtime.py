@@ -205,6 +205,12 @@ def test_a_missing_pm_qos_device_is_a_refusal_not_an_error(tmp_path: Path) -> No
                             "kernel has no PM QoS device)"]
 
 
+def test_a_device_that_cannot_be_written_is_a_refusal_naming_why(tmp_path: Path) -> None:
+    held = realtime.hold_wakeup_latency(5, str(tmp_path))  # a directory, not a device
+    assert held.latency_us is None
+    assert held.refused == ["CPU wake-up latency ≤ 5 µs: is a directory"]
+
+
 @pytest.mark.parametrize("latency_us", [-2, realtime.MAX_WAKEUP_LATENCY_US + 1])
 def test_a_wakeup_latency_out_of_range_is_an_error(latency_us: int) -> None:
     with pytest.raises(ValueError, match="latency_us must be -1"):

@@ -139,10 +139,14 @@ def hold_wakeup_latency(latency_us: int, device: str = CPU_LATENCY_DEVICE) -> Wa
     try:
         fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
     except OSError as exc:
-        grant = (f"grant write access to {device} to the service's user, and allow the "
-                 "device in the systemd unit" if isinstance(exc, PermissionError) else
-                 "this kernel has no PM QoS device")
-        held.refused.append(f"{what}: {_why(exc)} ({grant})")
+        if isinstance(exc, PermissionError):
+            hint = (f" (grant write access to {device} to the service's user, and allow the "
+                    "device in the systemd unit)")
+        elif isinstance(exc, FileNotFoundError):
+            hint = " (this kernel has no PM QoS device)"
+        else:
+            hint = ""
+        held.refused.append(f"{what}: {_why(exc)}{hint}")
         return held
     try:
         os.write(fd, struct.pack("=i", latency_us))
@@ -156,7 +160,8 @@ def hold_wakeup_latency(latency_us: int, device: str = CPU_LATENCY_DEVICE) -> Wa
 
 def describe(loop: Promotion, planner: Promotion | None,
              wakeup: WakeupLatency | None = None) -> str:
-    """One phrase for the ``started`` event: how the two threads are scheduled."""
+    """One phrase for the ``started`` event: how the two threads are scheduled, and the
+    wake-up latency held (if any)."""
     parts = []
     for who, p in (("loop", loop), ("planner", planner)):
         if p is None:
