@@ -163,7 +163,28 @@ def test_describe_says_what_each_thread_got() -> None:
 # ------------------------------------------------------------------ CPU wake-up latency
 
 DEVICE = realtime.CPU_LATENCY_DEVICE
-has_pm_qos = pytest.mark.skipif(not (os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)),
+
+
+def pm_qos_writable() -> bool:
+    """Whether this process may hold a PM QoS request (tried: a container's device rules
+    refuse what the file's mode bits allow; an open request is the default value, harmless)."""
+    try:
+        os.close(os.open(DEVICE, os.O_WRONLY))
+    except OSError:
+        return False
+    return True
+
+
+def others_may_not_write() -> bool:
+    """Whether the PM QoS device is root's alone, as Linux makes it (0600)."""
+    try:
+        st = os.stat(DEVICE)
+    except OSError:
+        return False
+    return st.st_uid == 0 and not st.st_mode & 0o022
+
+
+has_pm_qos = pytest.mark.skipif(not pm_qos_writable(),
                                 reason=f"{DEVICE} missing or not writable here")
 
 
@@ -230,8 +251,10 @@ def test_the_kernel_keeps_the_strictest_request_while_it_is_held() -> None:
 
 
 @linux_only
-@pytest.mark.skipif(not os.path.exists(DEVICE) or not hasattr(os, "geteuid")
-                    or os.geteuid() != 0, reason="dropping to an unprivileged user needs root")
+@pytest.mark.skipif(not others_may_not_write() or not hasattr(os, "geteuid")
+                    or os.geteuid() != 0,
+                    reason="needs root (to drop to an unprivileged user) and a device only root "
+                           "may write")
 def test_a_wakeup_latency_refused_for_the_user_says_how_to_grant_it() -> None:
     code = (
         "import os\n"
