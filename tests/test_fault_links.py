@@ -45,6 +45,8 @@ from scand.daemon.zenoh_config import free_loopback_port as _free_port
 from scand.links.errors import LinkDown, LinkTimeout
 from scand.links.sim.probe import ProbeSimulator
 from scand.links.sim.robot import ReceivedTarget, RobotSimulator
+from scand.links.sim.table import K_P as TABLE_K_P
+from scand.links.sim.table import T_V as TABLE_T_V
 from scand.links.sim.table import Setpoint, TableSimulator
 from scand.links.table import open_table_link
 from scand.links.table_wire import Cmd, TableFlags
@@ -898,13 +900,29 @@ def test_a_pulled_table_cable_is_link_down_and_the_table_watchdog_stops_it(
     assert any("table link down" in h for h in out.hold_reasons)  # the arm was told to hold
 
 
+def catch_up_bound_deg_s(pulled: Sample, last: Setpoint, alpha_max_deg_s2: float) -> float:
+    """deg/s, the fastest a drive that tracks the ``last`` setpoint it got (angle, speed
+    feed-forward, no acceleration feed-forward) may turn after ``pulled``: the speed it had
+    then, or the setpoint's speed plus the position loop's catch-up (``K_P``) of the lag it
+    had: the lag at the pull, and what it adds while the table is still slower than the
+    setpoint's speed (the speed loop's time constant ``T_V``, at most α_max). A drive that
+    extrapolated an acceleration, or a setpoint that reached it after the pull, goes faster."""
+    w_ff = last.omega_deg_s
+    lag = last.theta_deg + w_ff * (pulled.t_s - last.t_s) - pulled.theta_deg  # deg, ahead
+    way = math.copysign(1.0, w_ff if w_ff != 0.0 else lag)
+    behind = max(0.0, way * (w_ff - pulled.omega_deg_s))  # deg/s still to gain
+    lag_max = max(0.0, way * lag) + behind * (TABLE_T_V + behind / (2.0 * alpha_max_deg_s2))
+    return max(abs(pulled.omega_deg_s), abs(w_ff) + TABLE_K_P * lag_max)
+
+
 def test_a_pulled_table_cable_does_not_speed_the_table_up(table_unplugged: Outcome) -> None:
     out = table_unplugged
-    pulled = out.notes["pulled"]
-    w_cmd = abs(out.notes["last_setpoint"].omega_deg_s)
+    pulled, last = out.notes["pulled"], out.notes["last_setpoint"]
+    assert last.alpha_deg_s2 == 0.0  # speed feed-forward only: nothing to extrapolate
     during = [s for s in out.samples if pulled.t_s <= s.t_s <= out.notes["replugged"].t_s]
     fastest = max(abs(s.omega_deg_s) for s in during)
-    assert fastest <= max(abs(pulled.omega_deg_s), w_cmd) + 1.0, (fastest, pulled, w_cmd)
+    bound = catch_up_bound_deg_s(pulled, last, out.config.devices.table.alpha_max)
+    assert fastest <= bound + 0.05, (fastest, bound, pulled, last)
 
 
 def test_a_table_link_back_up_starts_from_where_the_table_is(table_unplugged: Outcome) -> None:
