@@ -221,8 +221,11 @@ async def test_a_stepped_wall_clock_does_not_move_the_loop(
     scan.hooks.append(step_clock)
     _, summary = await _scan_with(Faulty(rotate_out_of_range), scan)
     assert stepped
-    assert summary.loop["skipped"] == 0  # the loop runs on a monotonic clock
-    assert not any(e["kind"] == "late" and e["skipped"] for e in scan.trace.events)
+    # the loop runs on a monotonic clock: an hour's step would skip 90 000 deadlines at
+    # 25 Hz; a machine busy elsewhere may make it skip a few, never a second's worth
+    second = round(1.0 / scan.cell.dt)
+    assert summary.loop["skipped"] < second
+    assert not any(e["kind"] == "late" and e["skipped"] >= second for e in scan.trace.events)
     limits_ok(scan.cell, scan.trace.records)
     assert summary.path_done
     assert summary.measured + summary.not_measured == STEPS
