@@ -52,6 +52,19 @@ def fifo_permitted() -> bool:
 needs_fifo = pytest.mark.skipif(not fifo_permitted(), reason="SCHED_FIFO not permitted here")
 
 
+def run_as_nobody(as_root: str, as_nobody: str) -> list[str]:
+    """The lines a fresh interpreter prints that runs ``as_root`` (Python, with ``os``
+    imported), then drops to the unprivileged user and group 65534 and runs ``as_nobody``
+    (``realtime`` imported, before the drop: that user may not read the source)."""
+    code = ("import os\n"
+            "from scand.daemon import realtime\n"
+            f"{as_root}"
+            "os.setgid(65534); os.setuid(65534)\n"
+            f"{as_nobody}")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, check=True).stdout.splitlines()
+
+
 def test_nothing_asked_nothing_changed() -> None:
     def run() -> tuple[realtime.Promotion, Any, Any]:
         before = (os.sched_getscheduler(0), os.sched_getaffinity(0))
@@ -135,18 +148,13 @@ def test_fifo_for_the_thread_normal_for_what_it_starts_and_undone() -> None:
                     reason="dropping to an unprivileged user needs root")
 def test_refused_without_the_right_says_how_to_grant_it() -> None:
     # an unprivileged user with RLIMIT_RTPRIO 0 (what a unit without LimitRTPRIO= gives)
-    code = (
-        "import os, resource\n"
-        "from scand.daemon import realtime\n"  # imported first: nobody may not read it
-        "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
-        "os.setgid(65534); os.setuid(65534)\n"
+    out = run_as_nobody(
+        "import resource\n"
+        "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n",
         "before = os.sched_getscheduler(0)\n"
         "done = realtime.promote(30, -1)\n"
         "print(done.priority, os.sched_getscheduler(0) == before)\n"
-        "print(done.refused[0])\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=60, check=True).stdout.splitlines()
+        "print(done.refused[0])\n")
     assert out[0] == "0 True"
     assert out[1].startswith("SCHED_FIFO 30: not permitted")
     assert "LimitRTPRIO=30" in out[1]
@@ -256,16 +264,9 @@ def test_the_kernel_keeps_the_strictest_request_while_it_is_held() -> None:
                     reason="needs root (to drop to an unprivileged user) and a device only root "
                            "may write")
 def test_a_wakeup_latency_refused_for_the_user_says_how_to_grant_it() -> None:
-    code = (
-        "import os\n"
-        "from scand.daemon import realtime\n"
-        "os.setgid(65534); os.setuid(65534)\n"
-        "held = realtime.hold_wakeup_latency(0)\n"
-        "print(held.latency_us)\n"
-        "print(held.refused[0])\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=60, check=True).stdout.splitlines()
+    out = run_as_nobody("", "held = realtime.hold_wakeup_latency(0)\n"
+                            "print(held.latency_us)\n"
+                            "print(held.refused[0])\n")
     assert out[0] == "None"
     assert out[1].startswith("CPU wake-up latency ≤ 0 µs: not permitted (grant write access")
 
