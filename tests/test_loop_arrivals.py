@@ -10,18 +10,20 @@ here; the real Zenoh bus's inbox is tested at the end against a real session.
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
+import pytest
 from test_bus import WAIT_S, bus_pair, loc, toolpath_publisher
 
 from scand.cell import Cell
 from scand.daemon.bus import Received
 from scand.daemon.cycle import Cycle
 from scand.daemon.deadline import PlannerRunner
-from scand.daemon.loop import Links, Loop, LoopOptions, RealClock, VirtualClock
+from scand.daemon.loop import ColumnCost, Links, Loop, LoopOptions, RealClock, VirtualClock
 from scand.maps import MapCache
 from scand.patterns import generate, to_locations
 from scand.planning.fallback import rotate_out_of_range
@@ -174,6 +176,71 @@ async def test_columns_that_arrived_since_the_last_prefetch_are_computed_before_
     assert len(with_it) >= 15
     assert with_it == [0] * len(with_it)  # every column ready when the step reads it
     assert sum(c > 0 for c in without) >= 10  # else the newest one is computed in the step
+
+
+class ArrivalAtEachWait(RealClock):
+    """The real clock, with one more location arriving on the bus as the loop starts each
+    wait for its next deadline (after the tick's own prefetch: only the loop's idle time
+    can compute its column before the next tick)."""
+
+    def __init__(self, bus: ListeningBus, locations: list[Any]) -> None:
+        super().__init__()
+        self.bus = bus
+        self.locations = locations
+
+    async def wait_until(self, t: float, poll: Callable[[], None] | None = None) -> None:
+        if self.locations:
+            self.bus.arrive(Received([self.locations.pop(0)], 0.0, "test/toolpath", "json"))
+        await super().wait_until(t, poll)
+
+
+async def test_a_location_arriving_while_the_loop_waits_has_its_column_computed_then() -> None:
+    """The columns of a location that arrives while the loop waits for its next deadline
+    are computed in that idle time, not by the next step (nor before its ask: none are
+    computed there in this test, ``ask_prefetch=0``)."""
+    cell = _cell(dt=0.1)
+    planner = ColumnReader()
+    runner = PlannerRunner(planner, 0.7 * cell.dt, name="reader")
+    cycle = Cycle(cell, "reader")
+    cycle.bind_planner(runner)  # type: ignore[arg-type]
+    bus = ListeningBus()
+    locations = to_locations(generate("hold", steps=24, yaw=40.0), path_id="p1", dt=cell.dt)
+    stop = asyncio.Event()
+
+    def on_publish(kind: str, payload: dict[str, Any]) -> None:
+        if kind == "event" and payload["kind"] == "path_done":
+            stop.set()
+
+    clock = ArrivalAtEachWait(bus, list(locations[3:]))
+    loop = Loop(cycle, runner, bus, Links(), clock=clock, on_publish=on_publish,
+                options=LoopOptions(ask_prefetch=0))
+    cycle.accept(locations[:3])
+    try:
+        await asyncio.wait_for(loop.run(stop), 30.0)
+    finally:
+        assert runner.close(WAIT_S)
+    assert cycle.measured == 24
+    assert len(planner.computed) >= 20
+    assert planner.computed == [0] * len(planner.computed)  # every column ready in time
+
+
+def test_the_column_cost_learns_a_calls_fixed_cost_and_each_further_column() -> None:
+    cost = ColumnCost(alone_s=1e-3, extra_s=1e-4)
+    assert cost.fit(0.9e-3) == 0  # not even one
+    assert cost.fit(1e-3) == 1
+    assert cost.fit(1.55e-3) == 6
+    assert cost.fit(-1.0) == 0
+    assert cost.fit(math.nan) == 0
+    for _ in range(60):  # one column alone now costs 2 ms, eight in one call 3.4 ms
+        cost.learn(1, 2e-3)
+        cost.learn(8, 3.4e-3)
+    assert cost.alone_s == pytest.approx(2e-3)
+    assert cost.extra_s == pytest.approx(2e-4)
+    assert cost.fit(3.45e-3) == 8
+    assert cost.fit(1e-3) == 0  # a batch sized by the old, cheaper guess would overrun
+    cost.learn(4, 0.0)  # a call faster than one column alone (a clock's hiccup) …
+    assert cost.extra_s > 0.0  # … never makes more columns free
+    assert cost.fit(1.0) < 10_000
 
 
 async def test_far_columns_wait_for_a_whole_batch() -> None:

@@ -40,7 +40,9 @@ Arrivals. Samples are taken into the cycle (:meth:`Cycle.accept`: the path and i
 they arrive, not once a tick: the bus calls the loop's listener for each sample, and while
 the clock holds the thread before a deadline, or the loop waits for the planner, it polls
 the bus. A location put on Zenoh is so in the planner's window within a fraction of a
-millisecond, whatever the tick's phase. Each intake feeds the cycle for at most
+millisecond, whatever the tick's phase. One that arrives while the loop waits for its next
+deadline also has its map column computed then (the listener, :meth:`Loop._on_arrival`), off
+the next tick's critical path. Each intake feeds the cycle for at most
 ``_POLL_FEED_S``, 16 items at a time; the rest waits in the loop's backlog and is fed with the
 time left in the tick (step 5 comes after it). A sample of 100 000 locations is so taken in
 over a few hundred ticks instead of holding the loop for seconds; the backlog takes more from
@@ -204,6 +206,39 @@ class LoopOptions:
     # within prefetch_urgent of the step (locations that arrived since the last prefetch),
     # so that the step reads them instead of computing them in its budget; 0: none
     ask_prefetch: int = 4
+
+
+class ColumnCost:
+    """What computing ``n`` columns of a path's map in one call costs (s): ``alone_s`` for
+    the first, ``extra_s`` for each one more, both running estimates. One column alone is
+    mostly the call's fixed cost (a batched IK of one location over every table angle): on
+    the reference machine ~0.5 ms alone, ~0.15 ms more for each further one in the call.
+
+    >>> cost = ColumnCost(alone_s=1e-3, extra_s=2e-4)
+    >>> cost.fit(0.5e-3), cost.fit(1e-3), cost.fit(2e-3)
+    (0, 1, 6)
+    """
+
+    GAIN = 0.3  # weight of the newest measurement in the running estimates
+
+    def __init__(self, alone_s: float = 5e-4, extra_s: float = 1.5e-4) -> None:
+        self.alone_s = alone_s
+        self.extra_s = extra_s
+
+    def learn(self, n: int, took_s: float) -> None:
+        """One call computed ``n`` ≥ 1 columns in ``took_s``."""
+        g = self.GAIN
+        if n == 1:
+            self.alone_s = max(1e-5, (1.0 - g) * self.alone_s + g * took_s)
+        elif n > 1:
+            per = max(1e-5, (took_s - self.alone_s) / (n - 1))
+            self.extra_s = (1.0 - g) * self.extra_s + g * per
+
+    def fit(self, left_s: float) -> int:
+        """Most columns one call computes within ``left_s`` (0: not even one)."""
+        if not left_s >= self.alone_s:  # (NaN too)
+            return 0
+        return 1 + int((left_s - self.alone_s) / self.extra_s)
 
 
 def percentile(values: Iterable[float], q: float) -> float | None:
@@ -488,16 +523,19 @@ class Loop:
         self._late_unreported = 0
         self._last_late_report = -math.inf
         self._late_report: tuple[float, int, float] | None = None  # to publish this tick
-        self._column_s = 5e-4  # s, running estimate of one prefetched column's cost
+        self._column_cost = ColumnCost()  # what computing map columns costs, learnt
         self._backlog: deque[Any] = deque()  # items taken from the bus, not yet fed
         # s, longest one intake feeds the cycle; unbounded on a virtual clock, so that what
         # is fed when does not depend on the machine's speed
         self._feed_budget_s = math.inf if isinstance(self.clock, VirtualClock) else _POLL_FEED_S
         self._log = structlog.get_logger("scand.daemon.loop")
         self._collector: _Collector | None = None  # the cyclic GC, run by the loop (run())
+        # s (loop clock): while the loop waits for its next deadline, the latest instant an
+        # arrival's columns may still be computed in the bus's listener (None otherwise)
+        self._idle_until: float | None = None
         set_listener = getattr(bus, "set_listener", None)
         if set_listener is not None:
-            set_listener(self._accept_arrivals)
+            set_listener(self._on_arrival)
 
     @property
     def links_idle(self) -> bool:
@@ -512,7 +550,12 @@ class Loop:
         self._collector = _Collector.take_over()
         try:
             while due is not None:
-                await self.clock.wait_until(due, self._accept_arrivals)
+                if not isinstance(self.clock, VirtualClock):  # the same columns every run
+                    self._idle_until = due - self.options.prefetch_reserve_s
+                try:
+                    await self.clock.wait_until(due, self._accept_arrivals)
+                finally:
+                    self._idle_until = None
                 due = await self.tick(due, stop)
         finally:
             set_listener = getattr(self.bus, "set_listener", None)
@@ -850,6 +893,36 @@ class Loop:
         if self._backlog:
             self._feed(self._feed_budget_s)
 
+    def _on_arrival(self) -> None:
+        """The bus's listener (on the event loop, when a sample came): take the samples;
+        while the loop waits for its next deadline, also compute the columns of the path's
+        map that the next step will read and are still missing (those of the locations that
+        just came), for at most ``prefetch_slice_s`` and never past ``_idle_until``. The
+        next tick's ask then finds them ready instead of computing them on its critical path
+        (:meth:`_prefetch_for_ask`)."""
+        self._accept_arrivals()
+        until = self._idle_until
+        if until is None or self._stopping:
+            return
+        found = self._first_missing_ahead(self.options.prefetch_urgent)
+        maps = self.cycle.maps
+        if maps is None or found is None:
+            return
+        _, j, end = found
+        cost = self._column_cost
+        n = min(end - j, max(1, cost.fit(self.options.prefetch_slice_s)),
+                cost.fit(until - self.clock.now()))
+        if n >= 1:
+            self._compute_columns(maps, j, j + n)
+
+    def _compute_columns(self, maps: Any, j0: int, j1: int) -> None:
+        """Compute the map's columns ``[j0, j1)`` now, learning what that costs
+        (``_column_cost``, which sizes the batches that must end before a deadline)."""
+        t0 = time.perf_counter()
+        done = maps.prefetch(j0, j1)
+        if done:
+            self._column_cost.learn(done, time.perf_counter() - t0)
+
     def _take_from_bus(self) -> None:
         """Move what the bus holds into the loop's backlog, unless the backlog is long
         already (then the samples wait in the bus, whose bound is what admits them)."""
@@ -914,16 +987,12 @@ class Loop:
             if isinstance(self.clock, VirtualClock):  # the same batches on every run
                 n = min(end - j, _VIRTUAL_BATCH)
             else:
-                left = until - self.clock.now()
-                n = min(end - j, max(1, int(opts.prefetch_slice_s / self._column_s)),
-                        int(left / self._column_s))
+                cost = self._column_cost
+                n = min(end - j, max(1, cost.fit(opts.prefetch_slice_s)),
+                        cost.fit(until - self.clock.now()))
             if n < 1:
                 return
-            t0 = time.perf_counter()
-            done = maps.prefetch(j, j + n)
-            if done:
-                per = (time.perf_counter() - t0) / done
-                self._column_s = max(1e-5, 0.7 * self._column_s + 0.3 * per)
+            self._compute_columns(maps, j, j + n)
             await asyncio.sleep(0)  # link answers and arrivals between two batches
 
     def _prefetch_for_ask(self) -> None:
