@@ -60,6 +60,10 @@ async def test_measure_run_returns_the_figures() -> None:
     spread = f["spread_ms"]
     assert 0 < spread["n"] <= TICKS
     assert 0.0 <= spread["p50"] <= spread["p99"] <= spread["max"] < 1e3
+    issued = f["issued_after_ms"]  # the tick's last command: never before its deadline,
+    assert issued["n"] >= spread["n"]  # and after its first one
+    assert 0.0 <= issued["p50"] <= issued["p99"] <= issued["max"] < 1e3
+    assert issued["max"] >= spread["max"]
     assert f["planner_step_ms"]["n"] > 0
 
     cpu = f["cpu"]

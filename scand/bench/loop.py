@@ -202,7 +202,7 @@ class _Window:
         return {
             **{name: getattr(stats, name) for name in _Window.COUNTERS},
             "jitter_i": len(stats.jitter_s), "spread_i": len(stats.spread_s),
-            "work_i": len(stats.work_s),
+            "work_i": len(stats.work_s), "issued_i": len(stats.issued_after_s),
             "asked": runner.asked, "answered": runner.answered, "partial": runner.partial,
             "busy_misses": runner.busy_misses, "late_answers": runner.late_answers,
             "cut_offs": runner.cut_offs,
@@ -211,7 +211,7 @@ class _Window:
             "wall": time.perf_counter(), "mono": time.monotonic(),
             "cpu": time.process_time(), "utime": ru.ru_utime, "stime": ru.ru_stime,
             "steal": _steal_s(),
-            "jitter": None, "spread": None, "work": None, "compute": None,
+            "jitter": None, "spread": None, "work": None, "issued": None, "compute": None,
         }
 
     def close(self, running: Any) -> None:
@@ -221,7 +221,7 @@ class _Window:
         assert start is not None
         stats = running.loop.stats
         for ring, key in ((stats.jitter_s, "jitter"), (stats.spread_s, "spread"),
-                          (stats.work_s, "work")):
+                          (stats.work_s, "work"), (stats.issued_after_s, "issued")):
             if ring.maxlen is not None and len(ring) >= ring.maxlen:
                 raise RuntimeError(f"the loop's {key} ring wrapped: give it more samples")
             end[key] = list(ring)[start[f"{key}_i"]:end[f"{key}_i"]]
@@ -590,6 +590,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
         "pulses_lost": delta("pulses_lost"),
         "jitter_ms": _ms(end["jitter"]),
         "spread_ms": _ms(end["spread"]),
+        "issued_after_ms": _ms(end["issued"]),
         "work_ms": _ms(end["work"]),
         "planner_step_ms": _ms(end["compute"]),
         "cpu": {"wall_s": wall, "cpu_s": delta("cpu"), "user_s": delta("utime"),
@@ -664,7 +665,7 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     t = figures["targets"]
     lp = figures["loop"]
     hz = f"{lp['rate_hz']:g} Hz"
-    j, s = lp["jitter_ms"], lp["spread_ms"]
+    j, s, ia = lp["jitter_ms"], lp["spread_ms"], lp["issued_after_ms"]
     pj = lp["planner_step_ms"]
     st = lp.get("stalls")
 
@@ -691,6 +692,8 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
          + ("" if st is None else f"; {st['spread']['n']} over 1 ms, "
             f"{st['spread']['in_stalls']} of them in machine stalls"), "within 1 ms",
          _verdict(s["max"] is not None and s["max"] <= t["spread_max_ms"])),
+        (f"last command issued after the deadline p50 / p99 / max ({hz}, {ia['n']} ticks)",
+         f"{_f(ia['p50'])} / {_f(ia['p99'])} / {_f(ia['max'])} ms", "", ""),
         (f"planner step p50 / p99 / max ({hz}, {pj['n']} steps)",
          f"{_f(pj['p50'])} / {_f(pj['p99'])} / {_f(pj['max'])} ms",
          f"budget {lp['budget_ms']:g} ms", ""),

@@ -763,7 +763,7 @@ async def measure_load(config: Any, *, seconds: float, rate: float = DEFAULT_LOA
             tracemalloc.start(1)
             marks["trace"] = tracemalloc.take_snapshot()
         st, runner = running.loop.stats, running.runner
-        rings = (len(st.jitter_s) + len(st.work_s) + len(st.spread_s) + len(runner.compute_s)
+        rings = (st.ring_values() + len(runner.compute_s)
                  + sum(len(getattr(sim, attr, ())) for sim, attr in (
                      (running.table_sim, "setpoints"), (running.robot_sim, "targets"))))
         return {"ticks": st.ticks, "late": st.late, "skipped": st.skipped, "rings": rings,
@@ -1272,7 +1272,7 @@ def measure_soak(config: Any, plan: SessionPlan, *, rate_hz: float = DEFAULT_SOA
         """Values in the bounded rings (LoopStats, the runner's compute times): one block
         each."""
         st, runner = box["loop"].stats, box["runner"]
-        return len(st.jitter_s) + len(st.work_s) + len(st.spread_s) + len(runner.compute_s)
+        return st.ring_values() + len(runner.compute_s)
 
     def on_warm() -> None:
         box["warm_rings"] = rings()

@@ -267,11 +267,20 @@ class LoopStats:
     jitter_s: deque[float] = field(init=False)  # s, tick start − deadline
     work_s: deque[float] = field(init=False)  # s, a tick's work (start to return)
     spread_s: deque[float] = field(init=False)  # s, between the first and last command issued
+    # s, from the tick's deadline to its last command handed to its link (a tick's commands
+    # wait for the start of the tick and for a link still finishing the last one's answer)
+    issued_after_s: deque[float] = field(init=False)
 
     def __post_init__(self) -> None:
         self.jitter_s = deque(maxlen=self.samples)
         self.work_s = deque(maxlen=self.samples)
         self.spread_s = deque(maxlen=self.samples)
+        self.issued_after_s = deque(maxlen=self.samples)
+
+    def ring_values(self) -> int:
+        """Values held in the rings (each at most ``samples``)."""
+        return (len(self.jitter_s) + len(self.work_s) + len(self.spread_s)
+                + len(self.issued_after_s))
 
     def summary(self) -> dict[str, Any]:
         """Counters and percentiles (ms) as plain data."""
@@ -292,6 +301,7 @@ class LoopStats:
             "work_p99_ms": ms(self.work_s, 99),
             "spread_p99_ms": ms(self.spread_s, 99),
             "spread_max_ms": (max(self.spread_s) * 1e3) if self.spread_s else None,
+            "issued_after_p99_ms": ms(self.issued_after_s, 99),
         }
 
 
@@ -368,6 +378,7 @@ class _Issue:
 
     commands: Commands
     record: dict[str, Any]
+    due: float  # s (loop clock), the deadline of the tick they were issued at
     sent: dict[str, _Sent | None] = field(default_factory=dict)
     theta_measured: float | None = None  # rad, encoder after the setpoint
     tasks: list[asyncio.Task[None]] = field(default_factory=list)
@@ -577,7 +588,7 @@ class Loop:
             if not any(lane.busy for lane in self._lanes.values()):
                 break
             await asyncio.sleep(0)
-        issue = self._issue()
+        issue = self._issue(due)
         if issue is not None and issue.tasks:
             await asyncio.sleep(0)  # let the three tasks write their commands now
         if self._late_report is not None:  # said after the commands went out
@@ -645,13 +656,14 @@ class Loop:
 
     # ------------------------------------------------------------------ issuing
 
-    def _issue(self) -> _Issue | None:
-        """Start the pending commands, one task per link (they run at the next await)."""
+    def _issue(self, due: float) -> _Issue | None:
+        """Start the pending commands of the tick due at ``due`` (s), one task per link
+        (they run at the next await)."""
         if self._pending is None:
             return None
         commands, record = self._pending
         self._pending = None
-        issue = _Issue(commands, record)
+        issue = _Issue(commands, record, due)
         st = self.stats
         st.max_omega = max(st.max_omega, abs(commands.omega))
         st.max_alpha = max(st.max_alpha, abs(commands.alpha))
@@ -800,6 +812,8 @@ class Loop:
                   if s is not None and s.issued_s is not None]
         if len(issued) > 1:
             self.stats.spread_s.append(max(issued) - min(issued))
+        if issued:
+            self.stats.issued_after_s.append(max(issued) - issue.due)
         probe_sent = issue.sent.get("probe")
         if probe_sent is not None and probe_sent.error is not None:
             self.stats.pulses_lost += 1
