@@ -10,20 +10,18 @@ here; the real Zenoh bus's inbox is tested at the end against a real session.
 from __future__ import annotations
 
 import asyncio
-import math
 import threading
 import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
-import pytest
 from test_bus import WAIT_S, bus_pair, loc, toolpath_publisher
 
 from scand.cell import Cell
 from scand.daemon.bus import Received
 from scand.daemon.cycle import Cycle
 from scand.daemon.deadline import PlannerRunner
-from scand.daemon.loop import ColumnCost, Links, Loop, LoopOptions, RealClock, VirtualClock
+from scand.daemon.loop import Links, Loop, LoopOptions, RealClock, VirtualClock
 from scand.maps import MapCache
 from scand.patterns import generate, to_locations
 from scand.planning.fallback import rotate_out_of_range
@@ -222,25 +220,6 @@ async def test_a_location_arriving_while_the_loop_waits_has_its_column_computed_
     assert cycle.measured == 24
     assert len(planner.computed) >= 20
     assert planner.computed == [0] * len(planner.computed)  # every column ready in time
-
-
-def test_the_column_cost_learns_a_calls_fixed_cost_and_each_further_column() -> None:
-    cost = ColumnCost(alone_s=1e-3, extra_s=1e-4)
-    assert cost.fit(0.9e-3) == 0  # not even one
-    assert cost.fit(1e-3) == 1
-    assert cost.fit(1.55e-3) == 6
-    assert cost.fit(-1.0) == 0
-    assert cost.fit(math.nan) == 0
-    for _ in range(60):  # one column alone now costs 2 ms, eight in one call 3.4 ms
-        cost.learn(1, 2e-3)
-        cost.learn(8, 3.4e-3)
-    assert cost.alone_s == pytest.approx(2e-3)
-    assert cost.extra_s == pytest.approx(2e-4)
-    assert cost.fit(3.45e-3) == 8
-    assert cost.fit(1e-3) == 0  # a batch sized by the old, cheaper guess would overrun
-    cost.learn(4, 0.0)  # a call faster than one column alone (a clock's hiccup) …
-    assert cost.extra_s > 0.0  # … never makes more columns free
-    assert cost.fit(1.0) < 10_000
 
 
 async def test_far_columns_wait_for_a_whole_batch() -> None:

@@ -208,39 +208,6 @@ class LoopOptions:
     ask_prefetch: int = 4
 
 
-class ColumnCost:
-    """What computing ``n`` columns of a path's map in one call costs (s): ``alone_s`` for
-    the first, ``extra_s`` for each one more, both running estimates. One column alone is
-    mostly the call's fixed cost (a batched IK of one location over every table angle): on
-    the reference machine ~0.5 ms alone, ~0.15 ms more for each further one in the call.
-
-    >>> cost = ColumnCost(alone_s=1e-3, extra_s=2e-4)
-    >>> cost.fit(0.5e-3), cost.fit(1e-3), cost.fit(2e-3)
-    (0, 1, 6)
-    """
-
-    GAIN = 0.3  # weight of the newest measurement in the running estimates
-
-    def __init__(self, alone_s: float = 5e-4, extra_s: float = 1.5e-4) -> None:
-        self.alone_s = alone_s
-        self.extra_s = extra_s
-
-    def learn(self, n: int, took_s: float) -> None:
-        """One call computed ``n`` ≥ 1 columns in ``took_s``."""
-        g = self.GAIN
-        if n == 1:
-            self.alone_s = max(1e-5, (1.0 - g) * self.alone_s + g * took_s)
-        elif n > 1:
-            per = max(1e-5, (took_s - self.alone_s) / (n - 1))
-            self.extra_s = (1.0 - g) * self.extra_s + g * per
-
-    def fit(self, left_s: float) -> int:
-        """Most columns one call computes within ``left_s`` (0: not even one)."""
-        if not left_s >= self.alone_s:  # (NaN too)
-            return 0
-        return 1 + int((left_s - self.alone_s) / self.extra_s)
-
-
 def percentile(values: Iterable[float], q: float) -> float | None:
     """The ``q``-th percentile (0..100) of ``values``; None when there are none."""
     a = np.fromiter(values, dtype=float)
@@ -534,7 +501,7 @@ class Loop:
         self._late_unreported = 0
         self._last_late_report = -math.inf
         self._late_report: tuple[float, int, float] | None = None  # to publish this tick
-        self._column_cost = ColumnCost()  # what computing map columns costs, learnt
+        self._column_s = 5e-4  # s, running estimate of one prefetched column's cost
         self._backlog: deque[Any] = deque()  # items taken from the bus, not yet fed
         # s, longest one intake feeds the cycle; unbounded on a virtual clock, so that what
         # is fed when does not depend on the machine's speed
@@ -923,19 +890,26 @@ class Loop:
         if maps is None or found is None:
             return
         _, j, end = found
-        cost = self._column_cost
-        n = min(end - j, max(1, cost.fit(self.options.prefetch_slice_s)),
-                cost.fit(until - self.clock.now()))
+        n = self._batch(end - j, until)
         if n >= 1:
             self._compute_columns(maps, j, j + n)
 
+    def _batch(self, missing: int, until: float) -> int:
+        """Columns of the next batch: at most ``missing``, about ``prefetch_slice_s`` of
+        them (at least one), and as many as end before ``until`` (s, loop clock) by the
+        running estimate of one column's cost (0: not even one)."""
+        col = self._column_s
+        return min(missing, max(1, int(self.options.prefetch_slice_s / col)),
+                   int((until - self.clock.now()) / col))
+
     def _compute_columns(self, maps: Any, j0: int, j1: int) -> None:
-        """Compute the map's columns ``[j0, j1)`` now, learning what that costs
-        (``_column_cost``, which sizes the batches that must end before a deadline)."""
+        """Compute the map's columns ``[j0, j1)`` now, learning what one costs
+        (``_column_s``, which sizes the batches that must end before a deadline)."""
         t0 = time.perf_counter()
         done = maps.prefetch(j0, j1)
         if done:
-            self._column_cost.learn(done, time.perf_counter() - t0)
+            per = (time.perf_counter() - t0) / done
+            self._column_s = max(1e-5, 0.7 * self._column_s + 0.3 * per)
 
     def _take_from_bus(self) -> None:
         """Move what the bus holds into the loop's backlog, unless the backlog is long
@@ -1001,9 +975,7 @@ class Loop:
             if isinstance(self.clock, VirtualClock):  # the same batches on every run
                 n = min(end - j, _VIRTUAL_BATCH)
             else:
-                cost = self._column_cost
-                n = min(end - j, max(1, cost.fit(opts.prefetch_slice_s)),
-                        cost.fit(until - self.clock.now()))
+                n = self._batch(end - j, until)
             if n < 1:
                 return
             self._compute_columns(maps, j, j + n)
