@@ -406,7 +406,7 @@ class DaemonConfig(_Section, kw_only=True):
     cpu: int = -1  # CPU the loop and planner threads run on (-1: any)
     # µs, longest CPU wake-up latency asked of the kernel while the daemon runs (a PM QoS
     # request; 0: idle CPUs poll); -1: leave power management as it is (docs/daemon.md)
-    wakeup_latency_us: int = -1
+    wakeup_latency_us: int = 0
 
 
 class RobotLinkConfig(_Section, kw_only=True):

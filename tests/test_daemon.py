@@ -235,7 +235,7 @@ async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs(
     cpu = max(os.sched_getaffinity(0))
     config = make_config()
     config = msgspec.structs.replace(config, daemon=msgspec.structs.replace(
-        config.daemon, realtime_priority=12, cpu=cpu))
+        config.daemon, realtime_priority=12, cpu=cpu, wakeup_latency_us=-1))
     scan = Scan(config, stop_when=done)
     seen: dict[str, Any] = {}
     worker_tid: list[int] = []

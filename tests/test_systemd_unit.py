@@ -32,6 +32,7 @@ from scand.commands.run import EXIT_USAGE, SYSTEM_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "systemd" / "scand.service"
+UDEV_RULE = ROOT / "systemd" / "60-scand-cpu-latency.rules"
 INSTALLED_SCRIPT = "/usr/local/bin/scand"
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 WAIT_S = 20.0  # s, longest a subprocess may take
@@ -182,6 +183,25 @@ def test_the_unit_runs_unprivileged_and_hardened() -> None:
     assert "#LimitRTPRIO=30" in UNIT_TEXT
     assert not values(SERVICE, s, "LimitRTPRIO")
     assert not values(SERVICE, s, "CPUSchedulingPolicy")  # scand sets its two threads' own
+
+
+def test_the_service_may_hold_the_cpu_wakeup_latency_request_the_config_ships() -> None:
+    """``daemon.wakeup_latency_us`` is on as shipped: the unit lets the service reach
+    ``/dev/cpu_dma_latency`` (write only), and the udev rule shipped beside it gives the
+    unit's group write access to the root-owned device, and nothing more."""
+    from scand.config import default_config
+
+    assert default_config().daemon.wakeup_latency_us == 0
+    s = "Service"
+    allowed = {v.split()[0]: v.split()[1] for v in values(SERVICE, s, "DeviceAllow")}
+    assert allowed["/dev/cpu_dma_latency"] == "w"
+    rules = [line for line in UDEV_RULE.read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    assert len(rules) == 1
+    keys = dict(part.strip().split("==" if "==" in part else "=", 1)
+                for part in rules[0].split(","))
+    assert keys == {"KERNEL": '"cpu_dma_latency"', "GROUP": f'"{one(SERVICE, s, "Group")}"',
+                    "MODE": '"0620"'}  # root writes, the group writes, nobody else
 
 
 def test_every_group_of_directives_is_commented() -> None:

@@ -49,8 +49,8 @@ Zenoh's threads free on the others; with ``--realtime-priority N`` the two run u
 SCHED_FIFO (:mod:`scand.daemon.realtime`; where that is refused the figures are those of
 normal scheduling and the first line says so). ``--pin none`` pins nothing.
 ``--wakeup-latency-us N`` has the daemon hold a PM QoS request that keeps the machine's
-CPUs out of idle states slower than N µs to leave (``daemon.wakeup_latency_us``; off as
-shipped).
+CPUs out of idle states slower than N µs to leave (``daemon.wakeup_latency_us``; 0 as
+shipped: idle CPUs poll; -1 asks nothing).
 """
 
 from __future__ import annotations
@@ -83,6 +83,7 @@ DEFAULT_CPU_RATE_HZ = 10.0
 DEFAULT_CPU_SECONDS = 20.0
 DEFAULT_PATTERN = "cylindrical"
 DEFAULT_REALTIME_PRIORITY = 0  # as etc/scand.toml ships it: normal scheduling
+DEFAULT_WAKEUP_LATENCY_US = 0  # as etc/scand.toml ships it: idle CPUs poll
 _STEP_MARGIN = 20  # locations beyond the ticks measured (a tick advances at most one step)
 _RING_MARGIN = 100_000  # ring room for the ticks before the path starts and after it ends
 
@@ -124,11 +125,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="daemon.realtime_priority: SCHED_FIFO priority of the loop (the "
                              f"planner one below; default {DEFAULT_REALTIME_PRIORITY}, as "
                              "etc/scand.toml ships; 0: normal scheduling)")
-    parser.add_argument("--wakeup-latency-us", type=int, default=-1,
+    parser.add_argument("--wakeup-latency-us", type=int, default=DEFAULT_WAKEUP_LATENCY_US,
                         help="daemon.wakeup_latency_us: the CPU wake-up latency the daemon "
                              "asks the kernel for while it runs (µs; 0: idle CPUs poll; "
-                             "default -1, as etc/scand.toml ships: power management left "
-                             "as it is)")
+                             f"default {DEFAULT_WAKEUP_LATENCY_US}, as etc/scand.toml ships; "
+                             "-1: power management left as it is)")
     parser.add_argument("--no-witness", dest="witness", action="store_false",
                         help="do not run the stall witness (scand.bench.witness: one tiny "
                              "process per CPU noting when the machine ran nothing of it)")
@@ -141,7 +142,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def bench_config(config: Any, rate_hz: float, planner: str, *, cpu: int = -1,
-                 realtime_priority: int = 0, wakeup_latency_us: int = -1) -> Any:
+                 realtime_priority: int = 0,
+                 wakeup_latency_us: int = DEFAULT_WAKEUP_LATENCY_US) -> Any:
     """``config`` at ``rate_hz`` with ``planner``, Zenoh listening on a free loopback port,
     the loop and planner threads on ``cpu`` (-1: any) at SCHED_FIFO ``realtime_priority``
     (0: normal scheduling), the CPUs' wake-up latency held at ``wakeup_latency_us`` (µs; -1:
@@ -607,7 +609,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
 def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds: float,
             cpu_rate_hz: float, planner: str, pattern: str,
             generator_process: bool = False, random_phase: bool = True, cpu: int = -1,
-            realtime_priority: int = 0, wakeup_latency_us: int = -1,
+            realtime_priority: int = 0, wakeup_latency_us: int = DEFAULT_WAKEUP_LATENCY_US,
             witness: Any = None) -> dict[str, Any]:
     """Both parts: the loop at ``rate_hz`` for ``ticks`` ticks, then the CPU part at
     ``cpu_rate_hz`` for ``cpu_seconds`` (skipped at 0); the daemon's threads on ``cpu`` at

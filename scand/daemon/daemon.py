@@ -414,7 +414,8 @@ async def run_daemon(
                             + wakeup.refused)
         scheduling = realtime.describe(rt_loop, rt_planner, wakeup)
         if refused:
-            log.warning("real-time scheduling refused: running on without it", refused=refused)
+            log.warning("scheduling requests refused: running on without them",
+                        refused=refused)
             scheduling += f" (refused: {refused})"
         loop.publish_event({"kind": "started", "reason": _start_reason(
             name, cell, devices, table, robot, probe, findings) + f"; {scheduling}",
