@@ -878,7 +878,8 @@ class Loop:
         """The bus's listener (on the event loop, when a sample came): take the samples;
         while the loop waits for its next deadline, also compute the columns of the path's
         map that the next step will read and are still missing (those of the locations that
-        just came), for at most ``prefetch_slice_s`` and never past ``_idle_until``. The
+        just came): one batch (:meth:`_batch`: about ``prefetch_slice_s``), and only one that
+        ends before ``_idle_until`` by the estimate of a column's cost. The
         next tick's ask then finds them ready instead of computing them on its critical path
         (:meth:`_prefetch_for_ask`)."""
         self._accept_arrivals()
