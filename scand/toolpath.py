@@ -25,7 +25,7 @@ import math
 import os
 import re
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final, Literal
@@ -317,16 +317,31 @@ def normalize_encoding(encoding: str) -> Encoding | None:
 class _Codec:
     """The msgspec decoders of one encoding (built once; decoders are reusable)."""
 
-    def __init__(self, module: Any, label: str) -> None:
+    def __init__(self, module: Any, label: str,
+                 object_start: Callable[[bytes], bool]) -> None:
         self.label = label
         self.location = module.Decoder(Location)
         self.batch = module.Decoder(list[msgspec.Raw])
         self.any = module.Decoder()
+        self.object_start = object_start
+
+
+def _json_object_start(data: bytes) -> bool:
+    """Whether JSON ``data``'s first value opens an object (``{`` after whitespace)."""
+    for byte in data:
+        if byte not in b" \t\n\r":
+            return byte == 0x7B
+    return False
+
+
+def _msgpack_object_start(data: bytes) -> bool:
+    """Whether msgpack ``data`` starts with a fixmap (a map of at most 15 keys)."""
+    return bool(data) and 0x80 <= data[0] <= 0x8F
 
 
 _CODECS: dict[str, _Codec] = {
-    "json": _Codec(msgspec.json, "JSON"),
-    "msgpack": _Codec(msgspec.msgpack, "msgpack"),
+    "json": _Codec(msgspec.json, "JSON", _json_object_start),
+    "msgpack": _Codec(msgspec.msgpack, "msgpack", _msgpack_object_start),
 }
 
 _NONFINITE_TOKENS = (b"NaN", b"nan", b"Infinity", b"infinity", b"inf", b"Inf")
@@ -498,6 +513,8 @@ def decode_payload(
         return [Rejection(None, None,
                           f"payload is {len(raw)} bytes, over the {max_bytes}-byte limit")]
     codec = _CODECS[enc]
+    if codec.object_start(raw):  # a single location: no array to split (and no exception
+        return [_decode_element(0, raw, codec, dt)]  # from the array decoder to get there)
     try:
         elements: list[msgspec.Raw] = codec.batch.decode(raw)
     except msgspec.ValidationError:  # not an array: a single location
@@ -742,9 +759,13 @@ class PathAssembler:
 
     # -- feeding -----------------------------------------------------------------------------
 
-    def feed(self, loc: Location) -> list[Event]:
-        """Take one decoded location; return the events it caused (``[]`` for a plain accept)."""
-        why = location_error(loc, dt=self._dt)
+    def feed(self, loc: Location, *, checked: bool = False) -> list[Event]:
+        """Take one decoded location; return the events it caused (``[]`` for a plain accept).
+
+        ``checked``: ``loc`` came out of :func:`decode_payload` (or :func:`decode_location`)
+        with this assembler's Δt, which ran :func:`location_error` already; it is not run
+        again. The stream's rules (order, gaps, paths) are applied either way."""
+        why = None if checked else location_error(loc, dt=self._dt)
         if why is not None:
             seq = loc.seq if _seq_error(loc.seq) is None else None
             return [Event(REJECTED, seq, why, loc.path)]

@@ -385,6 +385,19 @@ def test_a_valid_location_is_accepted_as_sent(obj: dict[str, Any], encoding: str
 
 
 @FAST
+@given(st.one_of(st.tuples(valid_dicts(), st.sampled_from(["json", "msgpack"])),
+                mutated().map(lambda case: case[:2])),
+       st.sampled_from([b"", b" ", b"\n\t "]))
+def test_a_location_alone_decodes_as_in_an_array_of_one(case: tuple[dict[str, Any], str],
+                                                        space: bytes) -> None:
+    obj, encoding = case
+    alone = decode_payload(space + _encode(obj, encoding) if encoding == "json"
+                           else _encode(obj, encoding), encoding, dt=DT)
+    in_array = decode_payload(_encode([obj], encoding), encoding, dt=DT)
+    assert alone == in_array
+
+
+@FAST
 @given(valid_dicts(), st.integers(0, 2), st.integers(0, 2),
        st.floats(-1e-2, 1e-2, allow_nan=False))
 def test_a_perturbed_rotation_is_accepted_only_when_it_is_still_rigid(

@@ -396,9 +396,9 @@ def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
                 received.setdefault(seq, r.t_received)
         return out
 
-    def stamped_feed(items: Any) -> None:
+    def stamped_feed(items: Any, *args: Any) -> None:
         items = list(items)
-        feed(items)
+        feed(items, *args)
         now = time.monotonic()
         for seq in seqs(items):
             accepted.setdefault(seq, now)

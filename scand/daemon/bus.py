@@ -108,7 +108,9 @@ class BusError(RuntimeError):
 class Received(NamedTuple):
     """One toolpath sample as the loop receives it."""
 
-    items: list[Item]  # decode_payload's result: one Location or Rejection per element
+    # decode_payload's result with the bus's Δt: one Location or Rejection per element, the
+    # locations validated (the loop does not check them again)
+    items: list[Item]
     t_received: float  # s, the bus clock when Zenoh handed the sample over
     key: str  # the sample's key expression
     encoding: str  # "json" or "msgpack"; the sample's Zenoh encoding when unsupported

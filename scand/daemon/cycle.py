@@ -157,14 +157,14 @@ class Cycle:
         if self._reset_planner is not None:
             self._reset_planner(self.table)
 
-    def _feed(self, items: Iterable[Location | Rejection]) -> None:
+    def _feed(self, items: Iterable[Location | Rejection], checked: bool = False) -> None:
         for item in items:
             if self._reserve:
                 self._reserve -= 1
             if isinstance(item, Rejection):
                 events = self.assembler.feed_rejection(item)
             else:
-                events = self.assembler.feed(item)
+                events = self.assembler.feed(item, checked=checked)
             for e in events:
                 if e.kind == PATH_START:
                     self._start_path()
@@ -204,12 +204,15 @@ class Cycle:
             if self.maps is not None:
                 self.maps.reserve(total)
 
-    def accept(self, arrivals: Iterable[Location | Rejection]) -> None:
+    def accept(self, arrivals: Iterable[Location | Rejection], *,
+               checked: bool = False) -> None:
         """Take samples now, between ticks or while the planner is being asked: they join the
         path and its map at once; their events (path start, gaps, rejections …) come out
         with the next :meth:`finish`. A path that starts here drops the step being asked
-        about (its answer is ignored)."""
-        self._feed(arrivals)
+        about (its answer is ignored). ``checked``: the locations are
+        :func:`~scand.toolpath.decode_payload`'s, decoded with the cell's Δt, so already
+        validated (:meth:`PathAssembler.feed <scand.toolpath.PathAssembler.feed>`)."""
+        self._feed(arrivals, checked)
 
     def begin(self, arrivals: Iterable[Location | Rejection] = ()) -> StepContext | None:
         """Take the arrived samples; the context to ask the planner with, or None."""

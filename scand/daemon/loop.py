@@ -323,7 +323,10 @@ class TickHeartbeat(Protocol):
 class BusLike(Protocol):
     """What the loop needs of :class:`~scand.daemon.bus.Bus`."""
 
-    def drain(self) -> list[Received]: ...
+    def drain(self) -> list[Received]:
+        """The samples admitted since the last call, in order; their items are
+        :func:`~scand.toolpath.decode_payload`'s with the cell's Δt (validated)."""
+        ...
 
     def publish_state(self, record: Any) -> None: ...
 
@@ -933,7 +936,7 @@ class Loop:
             if self._stopping:
                 self._refuse(items)
             else:
-                self.cycle.accept(items)
+                self.cycle.accept(items, checked=True)  # the bus's: decoded and validated
                 self._track_path_start()
             if time.perf_counter() - t0 >= budget_s:
                 return
