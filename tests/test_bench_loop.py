@@ -128,4 +128,28 @@ def test_the_benchmark_counts_outliers_with_the_stalls_the_witness_saw(
         assert 0 <= stalls[what]["in_stalls"] <= stalls[what]["n"] <= counted, what
     assert 0 <= stalls["spread"]["in_stalls"] <= stalls["spread"]["n"]
     assert "outliers" not in loop  # the raw intervals stay out of the JSON
+    assert "puts" not in loop
     assert figures["witness"]["cpus"]
+    assert "the same, clear of machine stalls" in printed
+    put = loop["zenoh_ms"]["accepted_stalls"]
+    assert put["clear_ms"]["n"] + put["in_stalls"] == loop["zenoh_ms"]["accepted"]["n"]
+    assert 0 <= put["over_in_stalls"] <= put["over"] <= loop["zenoh_ms"]["accepted"]["n"]
+
+
+def test_latencies_clear_of_stalls_leave_out_exactly_the_puts_a_stall_overlaps() -> None:
+    from scand.bench.witness import Stall
+
+    stalls = [Stall(0, 10.0, 0.005), Stall(1, 20.0, 0.010)]  # [10, 10.005], [20, 20.010]
+    puts = [(9.9990, 9.9995),    # ends before the first stall: clear
+            (9.9990, 10.0060),   # spans it, 7 ms: in a stall, over 3 ms
+            (10.0040, 10.0045),  # starts inside it: in a stall
+            (15.0, 15.004),      # 4 ms, no stall: clear, over 3 ms
+            (20.0100, 20.0102),  # starts as the second ends: touching counts
+            (20.0101, 20.0103)]  # just after it: clear
+    got = bench_loop._clear_of_stalls(puts, stalls, 3e-3)
+    assert got["in_stalls"] == 3
+    assert (got["over"], got["over_in_stalls"]) == (2, 1)
+    clear = got["clear_ms"]
+    assert clear["n"] == 3
+    assert clear["max"] == pytest.approx(4.0)
+    assert bench_loop._clear_of_stalls(puts, [], 3e-3)["clear_ms"]["n"] == len(puts)

@@ -25,7 +25,9 @@ out) runs one tiny process per CPU at SCHED_FIFO 90 where permitted, noting ever
 more than about 2 ms in which that CPU ran nothing of it: the machine's own stalls (a virtual CPU
 the host did not run, or a CPU busy elsewhere), which stop every thread on that CPU. Each
 late tick, each tick whose commands spread over more than 1 ms and each miss is counted with
-how many of them overlap such a stall.
+how many of them overlap such a stall; put → accepted is also given over the locations
+whose put-to-accept interval overlapped no stall, with how many took over the 3 ms target
+and how many of those did overlap one.
 
 Zenoh latency: the generator stamps each put (``time.monotonic``, the bus's clock); the
 daemon's side is observed through :func:`run_daemon`'s ``on_ready`` hook, with the running
@@ -457,15 +459,37 @@ def _attribute(intervals: Sequence[tuple[float, float]], stalls: Sequence[Any],
 
 
 def _latencies(sent: dict[int, float], stamps: dict[str, dict[int, float]], t0: float,
-               t1: float) -> dict[str, Any]:
-    """put → received / queued / accepted (ms) of the locations put in ``[t0, t1]``."""
+               t1: float) -> tuple[dict[str, Any], list[tuple[float, float]]]:
+    """put → received / queued / accepted (ms) of the locations put in ``[t0, t1]``, and
+    each one's (put, accepted) instants (s, monotonic), for :func:`_clear_of_stalls`."""
     seqs = [s for s, t in sent.items() if t0 <= t <= t1
             and all(s in stamps[k] for k in ("received", "queued", "accepted"))]
     out: dict[str, Any] = {}
     for key in ("received", "queued", "accepted"):
         out[key] = _ms([stamps[key][s] - sent[s] for s in seqs])
     out["wait_for_tick"] = _ms([stamps["accepted"][s] - stamps["queued"][s] for s in seqs])
-    return out
+    return out, [(sent[s], stamps["accepted"][s]) for s in seqs]
+
+
+def _clear_of_stalls(puts: Sequence[tuple[float, float]], stalls: Sequence[Any],
+                     over_s: float) -> dict[str, Any]:
+    """Of the locations' (put, accepted) intervals ``puts`` (s, monotonic): put → accepted
+    (ms) of those that overlap no stall the witness saw, how many did overlap one, and of
+    those that took over ``over_s``, how many and how many of them overlapped one."""
+    starts = np.array([st.t for st in stalls], dtype=float)
+    ends = np.array([st.end for st in stalls], dtype=float)
+    clear: list[float] = []
+    over = over_in_stalls = 0
+    for a, b in puts:
+        # a stall overlaps [a, b] when it starts by b and ends from a on
+        hit = bool(np.any((starts <= b) & (ends >= a))) if starts.size else False
+        if not hit:
+            clear.append(b - a)
+        if b - a > over_s:
+            over += 1
+            over_in_stalls += hit
+    return {"clear_ms": _ms(clear), "in_stalls": len(puts) - len(clear),
+            "over": over, "over_in_stalls": over_in_stalls}
 
 
 async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN,
@@ -563,6 +587,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
 
     wall = delta("wall")
     sent = getattr(generator, "sent", {})
+    zenoh_ms, puts = _latencies(sent, box["stamps"], start["mono"], end["mono"])
     return {
         "rate_hz": 1.0 / cell.dt,
         "planner": _planner_info(planner),
@@ -600,9 +625,10 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
                 "steal_s": None if start["steal"] is None or end["steal"] is None
                 else delta("steal"),
                 "percent": 100.0 * delta("cpu") / wall if wall > 0 else math.nan},
-        "zenoh_ms": _latencies(sent, box["stamps"], start["mono"], end["mono"]),
+        "zenoh_ms": zenoh_ms,
         "window_s": (start["wall"], end["wall"]),  # perf_counter
         "outliers": box["outliers"],  # attributed to the witness's stalls by measure()
+        "puts": puts,  # (put, accepted), likewise
     }
 
 
@@ -639,8 +665,11 @@ def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds:
         if part is None:
             continue
         outliers = part.pop("outliers") or {}  # the raw intervals stay out of the figures
+        puts = part.pop("puts")
         if stalls is None:
             continue
+        part["zenoh_ms"]["accepted_stalls"] = _clear_of_stalls(
+            puts, stalls, TARGETS["zenoh_p99_ms"] * 1e-3)
         t0, t1 = part["window_s"]
         seen = [st for st in stalls if t0 <= st.t <= t1]
         part["stalls"] = {
@@ -729,6 +758,15 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
             rows.append((f"{label} p50 / p99 / max ({phz}, {v['n']} locations)",
                          f"{_f(v['p50'])} / {_f(v['p99'])} / {_f(v['max'])} ms", target,
                          verdict))
+            if key == "accepted" and "accepted_stalls" in z:
+                a = z["accepted_stalls"]
+                c = a["clear_ms"]
+                limit = f"{t['zenoh_p99_ms']:g} ms"
+                rows.append((f"  the same, clear of machine stalls ({c['n']} locations; "
+                             f"{a['in_stalls']} overlapped one)",
+                             f"{_f(c['p50'])} / {_f(c['p99'])} / {_f(c['max'])} ms; "
+                             f"{a['over']} over {limit}, {a['over_in_stalls']} of them in "
+                             "machine stalls", "", ""))
     if "cpu_run" in figures:
         c = figures["cpu_run"]
         cpu = c["cpu"]
