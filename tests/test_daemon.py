@@ -9,6 +9,7 @@ fixture fails a test that leaves an asyncio task or a thread behind.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import signal
@@ -243,13 +244,16 @@ async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs(
 
     def on_ready(running: Running) -> None:
         base_on_ready(running)
-        tid = running.runner._worker._thread.native_id
+        tid = running.runner.thread_id
         assert tid is not None
         worker_tid.append(tid)
         seen["loop"] = (os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
                         os.sched_getparam(0).sched_priority, os.sched_getaffinity(0))
         seen["planner"] = (os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK,
                            os.sched_getparam(tid).sched_priority, os.sched_getaffinity(tid))
+        pair = {threading.get_native_id(), tid}
+        tids = map(int, os.listdir("/proc/self/task"))
+        seen["others"] = {t: os.sched_getaffinity(t) for t in tids if t not in pair}
 
     scan.on_ready = on_ready  # type: ignore[method-assign]
     allowed = os.sched_getaffinity(0)
@@ -261,11 +265,21 @@ async def test_the_loop_and_planner_threads_run_real_time_while_the_daemon_runs(
     assert seen["loop"] == (os.SCHED_FIFO, 12, {cpu})
     assert seen["planner"] == (os.SCHED_FIFO, 11, {cpu})
     started = next(e for e in scan.trace.events if e.get("kind") == "started")
+    others = seen["others"]
+    assert others  # Zenoh's threads at least
+    if len(allowed) > 1:  # every other thread was moved off the pair's CPU
+        assert all(cpu not in cpus and cpus <= allowed for cpus in others.values()), others
+        moved = ", other threads off CPU {cpu}"
+    else:
+        moved = ""
     assert started["scheduling"] == (f"loop SCHED_FIFO 12 on CPU {cpu}, planner SCHED_FIFO 11 "
-                                     f"on CPU {cpu}")
-    # the test's thread (the daemon's loop) is given back as it was
+                                     f"on CPU {cpu}" + moved.format(cpu=cpu))
+    # the test's thread (the daemon's loop) is given back as it was, and so are the others
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert os.sched_getaffinity(0) == allowed
+    for t in others:
+        with contextlib.suppress(ProcessLookupError):  # ended since
+            assert os.sched_getaffinity(t) == allowed
 
 
 @has_pm_qos

@@ -160,12 +160,83 @@ def test_refused_without_the_right_says_how_to_grant_it() -> None:
     assert "LimitRTPRIO=30" in out[1]
 
 
+@linux_only
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two CPUs")
+def test_keep_off_moves_every_other_thread_off_the_cpu_and_gives_them_back() -> None:
+    allowed = os.sched_getaffinity(0)
+    cpu = max(allowed)
+    release = threading.Event()
+    started: list[int] = []
+
+    def bystander() -> None:  # a thread started before, as Zenoh's are
+        started.append(threading.get_native_id())
+        release.wait(10.0)
+
+    t = threading.Thread(target=bystander)
+    t.start()
+    while not started:
+        release.wait(0.001)
+    try:
+        def run() -> tuple[realtime.KeptOff, set[int], set[int], set[int], set[int], str]:
+            kept = realtime.keep_off(cpu, {threading.get_native_id()})
+            moved, own, runner = (os.sched_getaffinity(started[0]), os.sched_getaffinity(0),
+                                  os.sched_getaffinity(threading.main_thread().native_id or 0))
+            said = realtime.describe(realtime.Promotion(cpu=cpu), None, None, kept)
+            realtime.give_back(kept)
+            realtime.give_back(kept)  # idempotent
+            return kept, moved, own, runner, os.sched_getaffinity(started[0]), said
+
+        kept, moved, own, runner, after, said = in_thread(run)
+        assert not kept.refused
+        assert moved == allowed - {cpu}  # the bystander went to the other CPUs
+        assert runner == allowed - {cpu}  # so did the test runner's thread
+        assert own == allowed  # the caller's thread (in keep) was left as it was
+        assert said == f"loop normal scheduling on CPU {cpu}, other threads off CPU {cpu}"
+        assert after == allowed  # given back
+        assert os.sched_getaffinity(0) == allowed
+        assert (kept.cpu, kept.moved) == (None, 0)
+    finally:
+        release.set()
+        t.join()
+
+
+@linux_only
+def test_keep_off_leaves_a_thread_that_has_only_that_cpu() -> None:
+    cpu = max(os.sched_getaffinity(0))
+
+    def run() -> tuple[realtime.KeptOff, set[int]]:
+        before = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {cpu})
+        try:
+            kept = realtime.keep_off(cpu, set())  # this thread too, but it has no other CPU
+            mine = os.sched_getaffinity(0)
+            realtime.give_back(kept)
+            return kept, mine
+        finally:
+            os.sched_setaffinity(0, before)
+
+    kept, mine = in_thread(run)
+    assert mine == {cpu}
+    assert not kept.refused
+
+
+def test_keep_off_without_the_task_list_is_a_refusal(tmp_path: Path) -> None:
+    kept = realtime.keep_off(0, set(), tasks=str(tmp_path / "absent"))
+    assert (kept.cpu, kept.moved) == (None, 0)
+    assert len(kept.refused) == 1
+    assert "other threads off CPU 0" in kept.refused[0]
+
+
 def test_describe_says_what_each_thread_got() -> None:
     loop = realtime.Promotion(priority=30, cpu=1)
     planner = realtime.Promotion(priority=29, cpu=1)
     assert realtime.describe(loop, planner) == ("loop SCHED_FIFO 30 on CPU 1, planner "
                                                 "SCHED_FIFO 29 on CPU 1")
     assert realtime.describe(realtime.Promotion(), None) == "loop normal scheduling"
+    kept = realtime.KeptOff(cpu=1, moved=12)
+    assert realtime.describe(loop, planner, None, kept) == (
+        "loop SCHED_FIFO 30 on CPU 1, planner SCHED_FIFO 29 on CPU 1, other threads off CPU 1")
 
 
 # ------------------------------------------------------------------ CPU wake-up latency

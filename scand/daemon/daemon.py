@@ -44,6 +44,7 @@ import gc
 import inspect
 import math
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -403,16 +404,22 @@ async def run_daemon(
         loop = Loop(cycle, runner, bus, links, link_events=link_events, clock=clock,
                     options=loop_options, on_publish=publish, heartbeat=heartbeat)
         # the loop and the planner as a real-time pair (scand.daemon.realtime): Zenoh's
-        # threads, started with the bus, keep the other CPUs and the normal scheduler
+        # threads, started with the bus, keep the normal scheduler and, when the pair has a
+        # CPU, are moved off it
         dcfg = config.daemon
         rt_loop = realtime.promote(dcfg.realtime_priority, dcfg.cpu)
         stack.callback(realtime.restore, rt_loop)
         rt_planner = runner.promote(max(0, dcfg.realtime_priority - 1), dcfg.cpu)
+        kept = realtime.KeptOff()
+        if rt_loop.cpu is not None:
+            pair = {threading.get_native_id(), runner.thread_id or -1}
+            kept = realtime.keep_off(rt_loop.cpu, pair)
+            stack.callback(realtime.give_back, kept)
         wakeup = realtime.hold_wakeup_latency(dcfg.wakeup_latency_us)
         stack.callback(wakeup.release)
         refused = "; ".join(rt_loop.refused + [f"planner: {why}" for why in rt_planner.refused]
-                            + wakeup.refused)
-        scheduling = realtime.describe(rt_loop, rt_planner, wakeup)
+                            + kept.refused + wakeup.refused)
+        scheduling = realtime.describe(rt_loop, rt_planner, wakeup, kept)
         if refused:
             log.warning("scheduling requests refused: running on without them",
                         refused=refused)

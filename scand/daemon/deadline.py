@@ -131,6 +131,10 @@ class _Worker:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    @property
+    def thread_id(self) -> int | None:
+        return self._thread.native_id
+
 
 class _Mirror:
     """The worker thread's copy of the current path's map (see the module docstring)."""
@@ -259,6 +263,11 @@ class PlannerRunner:
         """The runner's events since the last call (``cut_off``, ``planner_restored``)."""
         events, self._events = self._events, []
         return events
+
+    @property
+    def thread_id(self) -> int | None:
+        """The native id of the planner's thread (None before it started)."""
+        return self._worker.thread_id
 
     def promote(self, priority: int, cpu: int, timeout_s: float = 1.0) -> realtime.Promotion:
         """Schedule the planner's thread with :func:`scand.daemon.realtime.promote` (run in

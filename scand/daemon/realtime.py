@@ -11,8 +11,12 @@ as one real-time pair (docs/daemon.md, "Scheduling"; the figures are in docs/ben
   with ``SCHED_RESET_ON_FORK``: a thread or process that either of them starts later (a
   plan query's worker, a child process) runs under the normal scheduler.
 - **one CPU** (``cpu`` ≥ 0; -1 leaves the affinity as it is): both threads on the same CPU,
-  so a hand-over of the interpreter lock between them never has to wake another CPU, and
-  threads started earlier (Zenoh's, which take samples off the network) keep the others.
+  so a hand-over of the interpreter lock between them never has to wake another CPU; and
+  every other thread of the process that runs by then (Zenoh's, which take samples off the
+  network, and those it starts later) is moved off that CPU onto the others it may use
+  (:func:`keep_off`). Left with the whole machine, the kernel wakes a Zenoh thread on the
+  CPU it last ran on, often the busy one, where it waits behind the loop or the planner
+  (docs/benchmarks.md, "Zenoh's threads off the loop's CPU").
 
 A third request concerns the whole machine: **CPU wake-up latency** (``latency_us`` ≥ 0; -1
 leaves the machine's power management as it is), a PM QoS request held on
@@ -32,14 +36,16 @@ request is refused with that reason.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 from dataclasses import dataclass, field
 
 from scand.config import MAX_WAKEUP_LATENCY_US
 
-__all__ = ["CPU_LATENCY_DEVICE", "MAX_PRIORITY", "MAX_WAKEUP_LATENCY_US", "Promotion",
-           "WakeupLatency", "describe", "hold_wakeup_latency", "promote", "restore"]
+__all__ = ["CPU_LATENCY_DEVICE", "MAX_PRIORITY", "MAX_WAKEUP_LATENCY_US", "KeptOff",
+           "Promotion", "WakeupLatency", "describe", "give_back", "hold_wakeup_latency",
+           "keep_off", "promote", "restore"]
 
 MAX_PRIORITY = 99
 """Highest SCHED_FIFO priority Linux has."""
@@ -109,6 +115,61 @@ def restore(done: Promotion) -> None:
 
 
 @dataclass
+class KeptOff:
+    """What :func:`keep_off` did to the process's other threads, and how to undo it."""
+
+    cpu: int | None = None  # the CPU they were moved off (None: none was moved)
+    moved: int = 0  # threads moved
+    refused: list[str] = field(default_factory=list)  # what could not be done, and why
+    _before: dict[int, set[int]] = field(default_factory=dict)  # thread id: CPUs before
+
+
+def keep_off(cpu: int, keep: set[int], tasks: str = "/proc/self/task") -> KeptOff:
+    """Move every thread of this process but those in ``keep`` (native thread ids: the loop's
+    and the planner's) off CPU ``cpu``, onto the other CPUs each may use. A thread with no
+    other CPU (the process was started on that one CPU alone) stays. Threads the moved ones
+    start later inherit their CPUs; those that ``keep``'s threads start inherit ``cpu``.
+    Never raises for a refusal; :func:`give_back` undoes it."""
+    done = KeptOff()
+    if not hasattr(os, "sched_setaffinity"):
+        done.refused.append(f"other threads off CPU {cpu}: this system has no CPU affinity")
+        return done
+    try:
+        tids = [int(name) for name in os.listdir(tasks)]
+    except OSError as exc:
+        done.refused.append(f"other threads off CPU {cpu}: {tasks}: {_why(exc)}")
+        return done
+    for tid in tids:
+        if tid in keep:
+            continue
+        try:
+            before = os.sched_getaffinity(tid)
+            if cpu not in before or len(before) < 2:
+                continue
+            os.sched_setaffinity(tid, before - {cpu})
+        except ProcessLookupError:  # it ended meanwhile
+            continue
+        except OSError as exc:
+            done.refused.append(f"thread {tid} off CPU {cpu}: {_why(exc)}")
+            continue
+        done._before[tid] = before
+    done.moved = len(done._before)
+    if done.moved:
+        done.cpu = cpu
+    return done
+
+
+def give_back(done: KeptOff) -> None:
+    """Undo :func:`keep_off`: each moved thread still running gets its CPUs back (widening an
+    affinity within the process's own is always allowed). Idempotent."""
+    for tid, before in done._before.items():
+        with contextlib.suppress(OSError):  # ended meanwhile
+            os.sched_setaffinity(tid, before)
+    done._before.clear()
+    done.moved, done.cpu = 0, None
+
+
+@dataclass
 class WakeupLatency:
     """A PM QoS CPU wake-up latency request (:func:`hold_wakeup_latency`); :meth:`release`
     ends it (closing the file is what ends it, so it also ends with the process)."""
@@ -159,9 +220,9 @@ def hold_wakeup_latency(latency_us: int, device: str = CPU_LATENCY_DEVICE) -> Wa
 
 
 def describe(loop: Promotion, planner: Promotion | None,
-             wakeup: WakeupLatency | None = None) -> str:
-    """One phrase for the ``started`` event: how the two threads are scheduled, and the
-    wake-up latency held (if any)."""
+             wakeup: WakeupLatency | None = None, kept: KeptOff | None = None) -> str:
+    """One phrase for the ``started`` event: how the two threads are scheduled, whether the
+    other threads were moved off their CPU, and the wake-up latency held (if any)."""
     parts = []
     for who, p in (("loop", loop), ("planner", planner)):
         if p is None:
@@ -170,6 +231,8 @@ def describe(loop: Promotion, planner: Promotion | None,
         if p.cpu is not None:
             how += f" on CPU {p.cpu}"
         parts.append(f"{who} {how}")
+    if kept is not None and kept.cpu is not None:
+        parts.append(f"other threads off CPU {kept.cpu}")
     if wakeup is not None and wakeup.latency_us is not None:
         parts.append(f"CPU wake-up latency ≤ {wakeup.latency_us} µs")
     return ", ".join(parts)
