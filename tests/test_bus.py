@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import socket
 import statistics
 import threading
@@ -27,6 +28,7 @@ import pytest
 import zenoh
 
 from scand.config import ConfigError, TlsConfig, ZenohConfig
+from scand.daemon import realtime
 from scand.daemon import zenoh_config as zc
 from scand.daemon.bus import (
     MAX_PENDING_PLANS,
@@ -493,6 +495,30 @@ async def test_plan_query_answers_with_the_handlers_bytes() -> None:
         assert seen[1][0].encoding == "msgpack"
         assert (seen[1][0].theta0, seen[1][0].omega0) == (0.0, 0.0)
         assert bus.stats().plan_queries == 2
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two CPUs and Linux affinity calls")
+async def test_a_plan_worker_started_after_keep_off_runs_off_the_loops_cpu() -> None:
+    """The daemon moves Zenoh's threads off the loop's CPU (daemon.cpu): the plan worker,
+    started by Zenoh's thread at the first query, then inherits their CPUs, not the loop's."""
+    allowed = os.sched_getaffinity(0)
+    cpu = max(allowed)
+    seen: list[set[int]] = []
+
+    def handler(request: PlanRequest) -> bytes:
+        seen.append(os.sched_getaffinity(0))
+        return b'{"format": "scand.plan/1", "steps": []}'
+
+    async with bus_pair() as (bus, other):
+        bus.set_plan_handler(handler)
+        kept = realtime.keep_off(cpu, {threading.get_native_id()})  # the loop's thread stays
+        try:
+            kind, _ = await plan_query(other, msgspec.json.encode(_plan_body()))
+        finally:
+            realtime.give_back(kept)
+    assert kind == "ok"
+    assert seen == [allowed - {cpu}]
 
 
 def _refuse(request: PlanRequest) -> bytes:
