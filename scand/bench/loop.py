@@ -476,13 +476,12 @@ def _clear_of_stalls(puts: Sequence[tuple[float, float]], stalls: Sequence[Any],
     """Of the locations' (put, accepted) intervals ``puts`` (s, monotonic): put → accepted
     (ms) of those that overlap no stall the witness saw, how many did overlap one, and of
     those that took over ``over_s``, how many and how many of them overlapped one."""
-    starts = np.array([st.t for st in stalls], dtype=float)
-    ends = np.array([st.end for st in stalls], dtype=float)
+    from scand.bench.witness import overlapping
+
     clear: list[float] = []
     over = over_in_stalls = 0
     for a, b in puts:
-        # a stall overlaps [a, b] when it starts by b and ends from a on
-        hit = bool(np.any((starts <= b) & (ends >= a))) if starts.size else False
+        hit = bool(overlapping(stalls, a, b))
         if not hit:
             clear.append(b - a)
         if b - a > over_s:
