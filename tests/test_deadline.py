@@ -12,6 +12,10 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -230,6 +234,114 @@ def test_runner_rejects_bad_budgets() -> None:
         PlannerRunner(Gate(), 0.0)
     with pytest.raises(ValueError, match="cutoff_after"):
         PlannerRunner(Gate(), 0.1, cutoff_after=-1)
+    with pytest.raises(ValueError, match="freeze_grace_s"):
+        PlannerRunner(Gate(), 0.1, freeze_grace_s=-0.001)
+
+
+# ------------------------------------------------------------------ a freeze of the machine
+
+FREEZE_S = 0.4  # s, how long the whole test process is stopped (SIGSTOP … SIGCONT)
+FREEZE_BUDGET_S = 0.3  # s, the step's budget in these tests: ends inside the freeze
+
+
+class FreezeWitness(Gate):
+    """Answers ``after_s`` after it has seen its own thread stand still for over half
+    ``FREEZE_S`` (the process was stopped): a step that the freeze interrupted, needing
+    ``after_s`` more once it runs again. ``resumed_at``: when it saw the freeze end."""
+
+    def __init__(self, after_s: float = 0.0) -> None:
+        super().__init__()
+        self.after_s = after_s
+        self.frozen_s = 0.0
+        self.resumed_at = math.inf
+
+    def step(self, ctx: StepContext) -> StepResult:
+        self.calls += 1
+        last = start = time.perf_counter()
+        while (now := time.perf_counter()) - start < WAIT_S:
+            self.frozen_s = max(self.frozen_s, now - last)
+            if self.frozen_s > FREEZE_S / 2:
+                self.resumed_at = min(self.resumed_at, now)
+                if now - self.resumed_at >= self.after_s:
+                    return rotate_out_of_range(ctx)
+            last = now
+            time.sleep(0.001)
+        raise AssertionError("the process was never frozen")
+
+
+def _freezer() -> Callable[[], None]:
+    """A ``poll`` for :meth:`PlannerRunner.ask` that, at its first call (the loop's thread
+    waiting for the answer), tells a shell started beforehand to stop this whole process
+    for ``FREEZE_S``, as a machine that stops running its virtual CPUs would (a second
+    SIGCONT later makes sure the process never stays stopped)."""
+    pid = os.getpid()
+    script = (f"read go; kill -STOP {pid}; sleep {FREEZE_S}; kill -CONT {pid}; "
+              f"sleep 2; kill -CONT {pid}")
+    shell = subprocess.Popen(["sh", "-c", script], stdin=subprocess.PIPE,
+                             start_new_session=True)
+    assert shell.stdin is not None
+    stdin = shell.stdin
+
+    def poll() -> None:
+        if not stdin.closed:
+            stdin.write(b"go\n")
+            stdin.close()
+    return poll
+
+
+needs_signals = pytest.mark.skipif(not hasattr(signal, "SIGSTOP") or sys.platform == "win32",
+                                   reason="stops the process with POSIX signals")
+
+
+@needs_signals
+async def test_a_planner_frozen_with_the_loop_is_not_charged_for_the_freeze(
+        runners: Any) -> None:
+    planner = FreezeWitness()
+    runner = runners(planner, budget_s=FREEZE_BUDGET_S, freeze_grace_s=1.0)
+    t0 = time.perf_counter()
+    answer = await runner.ask(_context(), _freezer())
+    waited = time.perf_counter() - t0
+    assert planner.frozen_s > FREEZE_S / 2  # the freeze happened during the step
+    assert answer.answer is not None  # used, not a fallback
+    assert not answer.missed
+    assert waited > FREEZE_BUDGET_S  # past the budget: the freeze did not count
+    assert (runner.answered, runner.after_freeze, runner.misses) == (1, 1, 0)
+
+
+@needs_signals
+async def test_the_freeze_grace_bounds_the_wait_after_the_freeze(runners: Any) -> None:
+    # the freeze begins early in the step: much of the budget is left when it ends, and the
+    # planner needs 0.15 s more; a grace of 1 s lets it answer, one of 0.05 s does not
+    for grace_s, answered in ((1.0, True), (0.05, False)):
+        planner = FreezeWitness(after_s=0.15)
+        runner = runners(planner, budget_s=FREEZE_BUDGET_S, freeze_grace_s=grace_s)
+        answer = await runner.ask(_context(), _freezer())
+        ended = time.perf_counter()
+        assert planner.resumed_at < ended  # the freeze happened during the step
+        assert answer.missed is not answered
+        assert (runner.after_freeze, runner.misses) == ((1, 0) if answered else (0, 1))
+        if not answered:  # given up 0.05 s after the freeze, not when the answer came
+            assert ended - planner.resumed_at < planner.after_s
+            assert await runner.idle(WAIT_S)
+            assert runner.late_answers == 1
+
+
+async def test_a_slow_planner_is_not_helped_by_the_freeze_grace(runners: Any) -> None:
+    planner = Gate(forever=True)
+    runner = runners(planner, budget_s=0.05, freeze_grace_s=1.0)
+    polls = 0
+
+    def poll() -> None:
+        nonlocal polls
+        polls += 1
+
+    t0 = time.perf_counter()
+    answer = await runner.ask(_context(), poll)
+    waited = time.perf_counter() - t0
+    assert answer.missed  # the loop ran throughout: nothing was frozen, nothing extended
+    assert polls > 0
+    assert waited < 0.05 + 1.0 / 2  # the budget and scheduling noise, never the grace
+    assert (runner.after_freeze, runner.misses) == (0, 1)
 
 
 # ------------------------------------------------------------------ the loop, virtual time

@@ -208,6 +208,7 @@ class _Window:
             "jitter_i": len(stats.jitter_s), "spread_i": len(stats.spread_s),
             "work_i": len(stats.work_s), "issued_i": len(stats.issued_after_s),
             "asked": runner.asked, "answered": runner.answered, "partial": runner.partial,
+            "after_freeze": runner.after_freeze,
             "busy_misses": runner.busy_misses, "late_answers": runner.late_answers,
             "cut_offs": runner.cut_offs,
             "compute_i": len(runner.compute_s),
@@ -413,15 +414,18 @@ def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
 
 def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
     """Wrap the loop's ``_account_lateness`` and ``_publish_record`` and the runner's
-    ``_missed`` (instance attributes, the classes untouched) to note when each late tick,
-    each tick whose commands spread over more than the target, and each miss happened:
+    ``_missed`` and ``ask`` (instance attributes, the classes untouched) to note when each
+    late tick, each tick whose commands spread over more than the target, each miss and
+    each answer waited for past its budget for a freeze of the loop happened:
     ``(t0, t1)`` intervals (s, ``time.perf_counter``: CLOCK_MONOTONIC on Linux, as the
     stall witness's) in which whatever made it must have happened."""
     loop, runner = running.loop, running.runner
     dt, late_after = loop.dt, loop.options.late_after_s
     spread_max = TARGETS["spread_max_ms"] * 1e-3
-    out: dict[str, list[tuple[float, float]]] = {"late": [], "spread": [], "miss": []}
+    out: dict[str, list[tuple[float, float]]] = {"late": [], "spread": [], "miss": [],
+                                                 "after_freeze": []}
     account, publish, missed = loop._account_lateness, loop._publish_record, runner._missed
+    ask = runner.ask
 
     def noted_lateness(start: float, due: float) -> float:
         if start - due > late_after:  # the previous tick's work, or this wake-up
@@ -441,9 +445,17 @@ def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
         out["miss"].append((now - (dt if "still computing" in why else budget), now))
         return missed(ctx, why)
 
+    async def noted_ask(ctx: Any, poll: Any = None) -> Any:
+        t0, before = time.perf_counter(), runner.after_freeze
+        answer = await ask(ctx, poll)
+        if runner.after_freeze > before:
+            out["after_freeze"].append((t0, time.perf_counter()))
+        return answer
+
     loop._account_lateness = noted_lateness
     loop._publish_record = noted_record
     runner._missed = noted_miss
+    runner.ask = noted_ask
     return out
 
 
@@ -606,6 +618,7 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
         "misses": delta("misses"),
         "busy_misses": delta("busy_misses"),
         "partial_answers": delta("partial"),
+        "after_freeze_answers": delta("after_freeze"),
         "late_answers": delta("late_answers"),
         "missed_ticks": miss_at,
         "late": delta("late"),
@@ -700,9 +713,9 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     st = lp.get("stalls")
 
     def seen(what: str) -> str:
-        if st is None:
+        a = None if st is None else st.get(what)
+        if a is None:
             return ""
-        a = st[what]
         return f" ({a['in_stalls']} of {a['n']} in machine stalls)"
 
     rows = [
@@ -711,6 +724,8 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
          f"{lp['partial_answers']} answered partial",
          "0",
          _verdict(lp["misses"] <= t["misses"])),
+        (f"  answers waited for past the budget, the loop frozen meanwhile ({hz})",
+         f"{lp.get('after_freeze_answers', 0)}{seen('after_freeze')}", "", ""),
         (f"late ticks (> 1 ms) / skipped deadlines ({hz})",
          f"{lp['late']} / {lp['skipped']}{seen('late')}", "0 / 0",
          _verdict(lp["late"] == 0 and lp["skipped"] == 0)),

@@ -91,6 +91,11 @@ SWITCH_INTERVAL_S = 5e-4
 #: time shrinks.
 FIRST_STEP_FRACTION = 0.8
 
+#: Share of Δt by which a planner step's wait is extended, at most, for stretches in which
+#: the loop's thread did not run while it waited (a freeze of the machine: the planner was
+#: frozen too; :mod:`scand.daemon.deadline`): the loop keeps the rest of its share.
+FREEZE_GRACE_FRACTION = 0.1
+
 _START_REST_S = 5.0  # s, longest wait for a table found moving at start to come to rest
 
 
@@ -160,6 +165,7 @@ class DaemonSummary:
     not_measured: int  # of those, not measured (out of range, arm clamped, rejected, pulse lost)
     late_answers: int  # planner answers that came after their deadline (discarded)
     partial_answers: int  # answers in time that were the planner's best when time ran out
+    after_freeze_answers: int  # answers waited for past the budget for a freeze of the loop
     cut_offs: int  # times the planner was cut off
     events: Counter[str] = field(default_factory=Counter)  # events published, by kind
     path_done: bool = False  # the last path ended normally (not cut)
@@ -380,6 +386,7 @@ async def run_daemon(
             cycle.q_cmd = np.array(actual.q_rad, dtype=float)
         budget_s = config.daemon.deadline_fraction * cell.dt if planner_deadline else None
         runner = PlannerRunner(planner, budget_s, first_budget_s=FIRST_STEP_FRACTION * cell.dt,
+                               freeze_grace_s=FREEZE_GRACE_FRACTION * cell.dt,
                                cutoff_after=(config.daemon.cutoff_after if cutoff_after is None
                                              else cutoff_after), name=name)
         stack.callback(runner.close)
@@ -448,6 +455,7 @@ async def run_daemon(
             steps=cycle.k + 1, measured=cycle.measured - stats.pulses_lost,
             not_measured=cycle.not_measured + stats.pulses_lost,
             late_answers=runner.late_answers, partial_answers=runner.partial,
+            after_freeze_answers=runner.after_freeze,
             cut_offs=runner.cut_offs, events=events,
             path_done=loop.last_path_end == "done",
             probe_count=None if probe_sim is None else probe_sim.count,

@@ -13,6 +13,15 @@ answer at most the budget, blocking the calling thread (:meth:`PlannerRunner.ask
   its budget passes is cancelled (it never runs) and counts as a miss, "still computing an
   earlier step". A hung planner thus misses every tick (the wait is the budget, as for any
   slow step) until it is cut off — exactly one miss per tick;
+- the loop's thread itself did not run for a stretch while it waited (the machine froze
+  both threads, or something else held the loop's CPU: a blocking wait of at most
+  ``POLL_S`` came back more than ``FREEZE_S`` late): the wait goes on after that stretch
+  for what was left of the budget when it began, ``freeze_grace_s`` at most per step (0
+  unless the caller gives it; the daemon gives 0.1·Δt). A planner frozen together with the
+  loop, its step interrupted, so gets a moment to answer once it runs again, and its answer
+  is used instead of a fallback (``after_freeze`` counts those that came past the budget).
+  A planner that is merely slow is not helped while the loop runs: its waits come back on
+  time, and it misses as before;
 - the planner raised: ``Answer(None, False, "raised TypeError: …")``;
 - after ``cutoff_after`` consecutive misses the planner is *cut off*: one ``cut_off`` event,
   and every later tick answers ``Answer(None, False, "cut off …")`` at once, so the caller uses
@@ -76,6 +85,11 @@ HANDOVER_MAX = 4096
 
 POLL_S = 5e-4
 """s, longest wait for the planner's answer between two calls of the caller's ``poll``."""
+
+FREEZE_S = 2e-3
+"""s, a blocking wait of the loop's thread that returns this much later than it was given
+means that thread did not run meanwhile (:func:`_wait`): longer than the interpreter lock's
+switch interval (0.5 ms) and a scheduler slice leave it waiting in normal operation."""
 
 
 class Answer(NamedTuple):
@@ -171,18 +185,47 @@ class _Mirror:
         return self.maps
 
 
+class _Waited(NamedTuple):
+    """How a wait for the planner's answer ended: ``done``; ``frozen_s`` (s), the time the
+    waiting thread was seen not to run (0: none seen); ``past_budget``: the answer came
+    after the original deadline, in the time the freeze grace gave."""
+
+    done: bool
+    frozen_s: float
+    past_budget: bool
+
+
 def _wait(fut: concurrent.futures.Future[Any], timeout_s: float,
-          poll: Callable[[], None] | None) -> bool:
+          poll: Callable[[], None] | None, grace_s: float = 0.0) -> _Waited:
     """Block until ``fut`` is done or ``timeout_s`` passed, calling ``poll()`` every
-    ``POLL_S``; True when it is done."""
-    deadline = time.perf_counter() + timeout_s
+    ``POLL_S``.
+
+    A round (one blocking wait of at most ``POLL_S``, and the ``poll`` after it, which the
+    loop bounds to about 0.5 ms) that ends more than ``FREEZE_S`` after its wait should
+    have is a stretch in which this thread did not run (the machine froze it, or it was
+    kept off its CPU). The planner's thread was most likely frozen with it, its step
+    interrupted, so after such a stretch the wait goes on for what was left of the budget
+    at the instant the round should have ended, ``grace_s`` (s) at most over the whole
+    wait: a planner frozen with the loop gets a moment to answer once it runs again,
+    instead of being charged for the freeze."""
+    due = time.perf_counter()  # when the current round should end
+    deadline = end = due + timeout_s
+    frozen_s = 0.0
     while True:
-        remaining = deadline - time.perf_counter()
+        now = time.perf_counter()
+        if (over := now - due) > FREEZE_S:
+            frozen_s += over
+            if grace_s > 0.0:
+                owed = min(end - due, grace_s)
+                grace_s -= owed
+                end = max(end, now + owed)
+        remaining = end - now
         if remaining <= 0.0:
-            return fut.done()
-        done, _ = concurrent.futures.wait([fut], min(remaining, POLL_S) if poll else remaining)
-        if done:
-            return True
+            return _Waited(fut.done(), frozen_s, fut.done() and now > deadline)
+        given = min(remaining, POLL_S) if poll else remaining
+        due = now + given
+        if concurrent.futures.wait([fut], given)[0]:
+            return _Waited(True, frozen_s, time.perf_counter() > deadline)
         if poll is not None:
             poll()
 
@@ -204,9 +247,13 @@ class PlannerRunner:
 
     def __init__(self, planner: Planner, budget_s: float | None, *,
                  cutoff_after: int = DEFAULT_CUTOFF_AFTER, name: str | None = None,
-                 isolate_maps: bool = True, first_budget_s: float | None = None) -> None:
+                 isolate_maps: bool = True, first_budget_s: float | None = None,
+                 freeze_grace_s: float = 0.0) -> None:
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0.0):
             raise ValueError(f"budget_s must be a finite number > 0 s, got {budget_s!r}")
+        if not (math.isfinite(freeze_grace_s) and freeze_grace_s >= 0.0):
+            raise ValueError(f"freeze_grace_s must be a finite number ≥ 0 s, "
+                             f"got {freeze_grace_s!r}")
         if cutoff_after < 0:
             raise ValueError(f"cutoff_after must be ≥ 0, got {cutoff_after}")
         self.planner = planner
@@ -218,12 +265,15 @@ class PlannerRunner:
         self.first_budget_s = (None if self.budget_s is None else
                                max(self.budget_s, float(first_budget_s or 0.0)))
         self._first = True  # the next step asked is a path's first
+        # s, most a step's wait is extended by for stretches the waiting thread did not run
+        self.freeze_grace_s = float(freeze_grace_s)
         self.cutoff_after = cutoff_after
         self.name = name or str(getattr(planner, "name", type(planner).__name__))
         self.isolate_maps = isolate_maps
         self.asked = 0  # steps asked for (queued to the planner; cancelled ones included)
         self.answered = 0  # answers in time
         self.partial = 0  # of those: the planner's best when its time ran out (partial)
+        self.after_freeze = 0  # of those: came past the budget, in a freeze's grace (_wait)
         self.misses = 0  # ticks missed (deadline passed or still busy)
         self.busy_misses = 0  # of those: the planner was still busy with an earlier step
         self.errors = 0  # steps that raised
@@ -339,20 +389,25 @@ class PlannerRunner:
         fut = self._worker.submit(self._step_job, job_ctx, gen)
         self._last = self._last_step = fut
         self.asked += 1
+        waited = _Waited(True, 0.0, False)
         if budget_s is None:
             concurrent.futures.wait([fut])
-        elif not _wait(fut, budget_s, poll):
+        elif not (waited := _wait(fut, budget_s, poll, self.freeze_grace_s)).done:
             if fut.cancel():  # it never started: an earlier step held the thread throughout
                 self._last, self._last_step = before  # that one is still what runs
                 self.busy_misses += 1
                 return self._missed(ctx, "still computing an earlier step")
             fut.add_done_callback(self._late)
-            return self._missed(ctx, f"no answer within {budget_s * 1e3:.1f} ms")
+            frozen = (f" (the loop did not run for {waited.frozen_s * 1e3:.1f} ms of it)"
+                      if waited.frozen_s else "")
+            return self._missed(ctx, f"no answer within {budget_s * 1e3:.1f} ms{frozen}")
         if (exc := fut.exception()) is not None:
             self.errors += 1
             self.consecutive_misses = 0
             return Answer(None, False, f"raised {type(exc).__name__}: {exc}")
         self.answered += 1
+        if waited.past_budget:
+            self.after_freeze += 1
         self.consecutive_misses = 0
         result = fut.result()
         if getattr(result, "partial", False):
