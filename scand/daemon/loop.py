@@ -71,6 +71,7 @@ import structlog
 from scand.daemon.bus import BusError, Received
 from scand.daemon.cycle import Commands, Cycle
 from scand.daemon.deadline import PlannerRunner
+from scand.daemon.warm import ArrivalWarmer
 from scand.links.errors import LinkError
 from scand.links.probe import ProbeLink
 from scand.links.robot import RobotLink
@@ -206,6 +207,9 @@ class LoopOptions:
     # within prefetch_urgent of the step (locations that arrived since the last prefetch),
     # so that the step reads them instead of computing them in its budget; 0: none
     ask_prefetch: int = 4
+    # a warm-up of the arrival path (scand.daemon.warm) every this long while the loop waits
+    # for its next deadline, on a real clock; 0: none
+    warm_every_s: float = 1e-2
 
 
 def percentile(values: Iterable[float], q: float) -> float | None:
@@ -514,6 +518,8 @@ class Loop:
         # s (loop clock): while the loop waits for its next deadline, the latest instant an
         # arrival's columns may still be computed in the bus's listener (None otherwise)
         self._idle_until: float | None = None
+        self._warmer = (ArrivalWarmer(cycle.cell) if self.options.warm_every_s > 0.0
+                        and not isinstance(self.clock, VirtualClock) else None)
         set_listener = getattr(bus, "set_listener", None)
         if set_listener is not None:
             set_listener(self._on_arrival)
@@ -529,6 +535,8 @@ class Loop:
         """Tick until ``stop`` is set and the table is at rest; then hold, stop, disarm."""
         due: float | None = self.clock.now()
         self._collector = _Collector.take_over()
+        warming = (None if self._warmer is None else
+                   asyncio.create_task(self._keep_warm(self._warmer), name="scand-warm-up"))
         try:
             while due is not None:
                 if not isinstance(self.clock, VirtualClock):  # the same columns every run
@@ -539,6 +547,8 @@ class Loop:
                     self._idle_until = None
                 due = await self.tick(due, stop)
         finally:
+            if warming is not None:
+                warming.cancel()
             set_listener = getattr(self.bus, "set_listener", None)
             if set_listener is not None:
                 set_listener(None)
@@ -866,6 +876,18 @@ class Loop:
             except LinkError as exc:
                 self._log.info("reopen failed", link=name, error=str(exc))
                 wait_s = min(_REOPEN_MAX_S, 2.0 * wait_s)
+
+    async def _keep_warm(self, warmer: ArrivalWarmer) -> None:
+        """While the loop waits for its next deadline (the event loop running, more than
+        ``prefetch_reserve_s`` before it): one warm-up of the arrival path every
+        ``warm_every_s``, so that a location arriving after a long wait finds its code in
+        the caches (:mod:`scand.daemon.warm`)."""
+        every = self.options.warm_every_s
+        while True:
+            await asyncio.sleep(every)
+            until = self._idle_until
+            if until is not None and self.clock.now() < until:
+                warmer()
 
     # ------------------------------------------------------------------ planning
 
