@@ -105,7 +105,7 @@ def test_bench_loop_is_registered() -> None:
     assert args.func is bench_loop.run
     assert (args.ticks, args.cpu_seconds, args.rate, args.cpu_rate) == (2000, 5.0, 100.0, 10.0)
     assert args.planner == "ray_shooting"
-    assert (args.pin, args.realtime_priority) == ("process", bench_loop.DEFAULT_REALTIME_PRIORITY)
+    assert (args.pin, args.realtime_priority) == ("threads", bench_loop.DEFAULT_REALTIME_PRIORITY)
     assert args.generator == "process"  # puts from outside, as a real generator's come
 
 

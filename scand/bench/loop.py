@@ -41,15 +41,18 @@ window"; "queued → accepted" is the loop's own share of it.
 
 The daemon, the simulators and (with ``--generator inline``) the generator run in this
 process; by default the generator is a child process free to use any core. By default
-(``--pin process``) this process is pinned to one CPU (``--cpu``, default the first it may
-use): the simulators, its Zenoh sessions and the planner's thread share that CPU with the
-loop, so the CPU figure is an
-upper bound for the daemon alone, under the scheduling the shipped configuration asks
-for (``--realtime-priority``, default ``DEFAULT_REALTIME_PRIORITY``: normal scheduling).
-``--pin threads`` pins only the daemon's loop and planner threads (``daemon.cpu``), with
-Zenoh's threads free on the others; with ``--realtime-priority N`` the two run under
-SCHED_FIFO (:mod:`scand.daemon.realtime`; where that is refused the figures are those of
-normal scheduling and the first line says so). ``--pin none`` pins nothing.
+(``--pin threads``, since session 8: the deployment docs/deployment.md recommends) only the
+daemon's loop and planner threads are pinned, to one CPU (``daemon.cpu``: ``--cpu``, default
+the last this process may use), and the process's other threads (Zenoh's, the simulators'
+none: they run on the event loop) are kept off it. ``--pin process`` (the default until
+session 7) pins the whole process to one CPU (``--cpu``, default the first it may use): the
+simulators, its Zenoh sessions and the planner's thread share that CPU with the loop.
+Either way the CPU figure counts the simulators too, an upper bound for the daemon alone,
+under the scheduling the shipped configuration asks for (``--realtime-priority``, default
+``DEFAULT_REALTIME_PRIORITY``: normal scheduling); with ``--realtime-priority N`` the loop
+and planner threads run under SCHED_FIFO (:mod:`scand.daemon.realtime`; where that is
+refused the figures are those of normal scheduling and the first line says so).
+``--pin none`` pins nothing.
 ``--wakeup-latency-us N`` has the daemon hold a PM QoS request that keeps the machine's
 CPUs out of idle states slower than N µs to leave (``daemon.wakeup_latency_us``; 0 as
 shipped: idle CPUs poll; -1 asks nothing).
@@ -119,10 +122,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="when the generator puts each location: at a random phase of "
                              "its Δt slot (default: a generator with a clock of its own), or "
                              "at the demo's fixed schedule (one phase of the tick only)")
-    parser.add_argument("--pin", choices=("process", "threads", "none"), default="process",
-                        help="process (default): the whole process on --cpu; threads: only "
-                             "the daemon's loop and planner threads (daemon.cpu), the rest of "
-                             "the process free; none: no pinning")
+    parser.add_argument("--pin", choices=("threads", "process", "none"), default="threads",
+                        help="threads (default, as docs/deployment.md recommends): only the "
+                             "daemon's loop and planner threads on --cpu (daemon.cpu), the "
+                             "process's other threads kept off it; process: the whole "
+                             "process on --cpu; none: no pinning")
     parser.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY,
                         help="daemon.realtime_priority: SCHED_FIFO priority of the loop (the "
                              f"planner one below; default {DEFAULT_REALTIME_PRIORITY}, as "
