@@ -14,9 +14,10 @@ answer at most the budget, blocking the calling thread (:meth:`PlannerRunner.ask
   earlier step". A hung planner thus misses every tick (the wait is the budget, as for any
   slow step) until it is cut off — exactly one miss per tick;
 - the loop's thread itself did not run for a stretch while it waited (the machine froze
-  both threads, or something else held the loop's CPU: a blocking wait of at most
-  ``POLL_S`` came back more than ``FREEZE_S`` late): the wait goes on after that stretch
-  for what was left of the budget when it began, ``freeze_grace_s`` at most per step (0
+  both threads, or something else held the loop's CPU: a round of the wait, a blocking
+  wait of at most ``POLL_S`` and the poll after it, ended more than ``FREEZE_S`` late): the
+  wait goes on after that stretch for what was left of the budget when that round began,
+  ``freeze_grace_s`` at most per step (0
   unless the caller gives it; the daemon gives 0.1·Δt). A planner frozen together with the
   loop, its step interrupted, so gets a moment to answer once it runs again, and its answer
   is used instead of a fallback (``after_freeze`` counts those that came past the budget).
@@ -87,9 +88,10 @@ POLL_S = 5e-4
 """s, longest wait for the planner's answer between two calls of the caller's ``poll``."""
 
 FREEZE_S = 2e-3
-"""s, a blocking wait of the loop's thread that returns this much later than it was given
-means that thread did not run meanwhile (:func:`_wait`): longer than the interpreter lock's
-switch interval (0.5 ms) and a scheduler slice leave it waiting in normal operation."""
+"""s, a round of the wait for the planner (a blocking wait and the poll after it) that ends
+this much later than its wait was given means the waiting thread did not run meanwhile
+(:func:`_wait`): more than the interpreter lock's switch interval (0.5 ms), a poll (~0.5 ms)
+and most of a scheduler slice leave it waiting in normal operation."""
 
 
 class Answer(NamedTuple):
@@ -205,10 +207,10 @@ def _wait(fut: concurrent.futures.Future[Any], timeout_s: float,
     have is a stretch in which this thread did not run (the machine froze it, or it was
     kept off its CPU). The planner's thread was most likely frozen with it, its step
     interrupted, so after such a stretch the wait goes on for what was left of the budget
-    at the instant the round should have ended, ``grace_s`` (s) at most over the whole
-    wait: a planner frozen with the loop gets a moment to answer once it runs again,
-    instead of being charged for the freeze."""
-    due = time.perf_counter()  # when the current round should end
+    when that round began (the stretch may have begun with it), ``grace_s`` (s) at most over
+    the whole wait: a planner frozen with the loop gets a moment to answer once it runs
+    again, instead of being charged for the freeze."""
+    began = due = time.perf_counter()  # when the current round began, when it should end
     deadline = end = due + timeout_s
     frozen_s = 0.0
     while True:
@@ -216,14 +218,14 @@ def _wait(fut: concurrent.futures.Future[Any], timeout_s: float,
         if (over := now - due) > FREEZE_S:
             frozen_s += over
             if grace_s > 0.0:
-                owed = min(end - due, grace_s)
+                owed = min(end - began, grace_s)
                 grace_s -= owed
                 end = max(end, now + owed)
         remaining = end - now
         if remaining <= 0.0:
             return _Waited(fut.done(), frozen_s, fut.done() and now > deadline)
         given = min(remaining, POLL_S) if poll else remaining
-        due = now + given
+        began, due = now, now + given
         if concurrent.futures.wait([fut], given)[0]:
             return _Waited(True, frozen_s, time.perf_counter() > deadline)
         if poll is not None:

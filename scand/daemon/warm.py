@@ -24,7 +24,7 @@ import msgspec
 
 from scand.cell import Cell
 from scand.daemon.cycle import Cycle
-from scand.toolpath import Location, decode_payload, encode_location
+from scand.toolpath import Location, Rejection, decode_payload, encode_location
 
 __all__ = ["RENEW_AFTER", "ArrivalWarmer"]
 
@@ -49,7 +49,7 @@ class ArrivalWarmer:
     def __call__(self) -> None:
         if self._seq >= RENEW_AFTER:
             self._cycle, self._seq = Cycle(self.cell, "warm-up"), 0
-        items = []
+        items: list[Location | Rejection] = []
         for encoding, payload in self._payloads:
             items = decode_payload(payload, encoding, dt=self.cell.dt)
         fed = [msgspec.structs.replace(item, seq=self._seq) for item in items
