@@ -129,3 +129,29 @@ def test_no_warm_ups_on_a_virtual_clock_or_when_switched_off() -> None:
         assert off._warmer is None
     finally:
         assert runner.close(5.0)
+
+
+async def test_a_failing_warm_up_stops_the_warm_ups_and_nothing_else() -> None:
+    cell = default_cell()
+    runner = PlannerRunner(_Fallback(), 0.05)
+    cycle = Cycle(cell, "fallback")
+    cycle.bind_planner(runner)  # type: ignore[arg-type]
+    bus = _Bus()
+    locations = to_locations(generate("hold", steps=4, yaw=40.0), path_id="p1", dt=cell.dt)
+    bus.inbox.append(Received(list(locations), 0.0, "test/toolpath", "json"))
+    loop = Loop(cycle, runner, bus, Links(), clock=RealClock(),
+                options=LoopOptions(warm_every_s=0.01))
+    calls = 0
+
+    def broken() -> None:
+        nonlocal calls
+        calls += 1
+        raise RuntimeError("warm-up bug")
+
+    loop._warmer = broken  # type: ignore[assignment]
+    try:
+        await _run(loop, 0.8)
+    finally:
+        assert runner.close(5.0)
+    assert calls == 1  # tried once, then no more
+    assert any(e.get("kind") == "path_done" for e in bus.events)  # the path ran all the same

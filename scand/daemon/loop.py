@@ -887,7 +887,11 @@ class Loop:
             await asyncio.sleep(every)
             until = self._idle_until
             if until is not None and self.clock.now() < until:
-                warmer()
+                try:
+                    warmer()
+                except Exception:  # a bug there must cost the warm-ups, nothing else
+                    self._log.exception("arrival warm-up failed: no more warm-ups")
+                    return
 
     # ------------------------------------------------------------------ planning
 
