@@ -223,7 +223,8 @@ def _wait(fut: concurrent.futures.Future[Any], timeout_s: float,
                 end = max(end, now + owed)
         remaining = end - now
         if remaining <= 0.0:
-            return _Waited(fut.done(), frozen_s, fut.done() and now > deadline)
+            done = fut.done()  # once: the answer may come between two calls
+            return _Waited(done, frozen_s, done and now > deadline)
         given = min(remaining, POLL_S) if poll else remaining
         began, due = now, now + given
         if concurrent.futures.wait([fut], given)[0]:
