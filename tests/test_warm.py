@@ -98,7 +98,9 @@ async def test_the_loop_warms_up_while_it_waits_and_its_own_cycle_sees_nothing_o
     assert runner.asked == 0  # nor its planner
 
 
-async def test_a_path_runs_as_before_with_warm_ups_between_its_ticks() -> None:
+def _loop_with_a_path() -> tuple[Loop, PlannerRunner, Cycle, _Bus, int]:
+    """A loop on a real clock, warming up every 10 ms, with a 4-location path in its bus;
+    and how many locations that path has."""
     cell = default_cell()
     runner = PlannerRunner(_Fallback(), 0.05)
     cycle = Cycle(cell, "fallback")
@@ -108,6 +110,11 @@ async def test_a_path_runs_as_before_with_warm_ups_between_its_ticks() -> None:
     bus.inbox.append(Received(list(locations), 0.0, "test/toolpath", "json"))
     loop = Loop(cycle, runner, bus, Links(), clock=RealClock(),
                 options=LoopOptions(warm_every_s=0.01))
+    return loop, runner, cycle, bus, len(locations)
+
+
+async def test_a_path_runs_as_before_with_warm_ups_between_its_ticks() -> None:
+    loop, runner, cycle, bus, n = _loop_with_a_path()
     try:
         await _run(loop, 0.8)
     finally:
@@ -115,7 +122,7 @@ async def test_a_path_runs_as_before_with_warm_ups_between_its_ticks() -> None:
     assert loop._warmer is not None
     assert loop._warmer.calls > 0
     assert cycle.path_id == "p1"  # the daemon's path, not the scratch one
-    assert len(cycle.assembler) == len(locations)
+    assert len(cycle.assembler) == n
     assert any(e.get("kind") == "path_done" for e in bus.events)
 
 
@@ -132,15 +139,7 @@ def test_no_warm_ups_on_a_virtual_clock_or_when_switched_off() -> None:
 
 
 async def test_a_failing_warm_up_stops_the_warm_ups_and_nothing_else() -> None:
-    cell = default_cell()
-    runner = PlannerRunner(_Fallback(), 0.05)
-    cycle = Cycle(cell, "fallback")
-    cycle.bind_planner(runner)  # type: ignore[arg-type]
-    bus = _Bus()
-    locations = to_locations(generate("hold", steps=4, yaw=40.0), path_id="p1", dt=cell.dt)
-    bus.inbox.append(Received(list(locations), 0.0, "test/toolpath", "json"))
-    loop = Loop(cycle, runner, bus, Links(), clock=RealClock(),
-                options=LoopOptions(warm_every_s=0.01))
+    loop, runner, _, bus, _ = _loop_with_a_path()
     calls = 0
 
     def broken() -> None:
