@@ -187,6 +187,25 @@ async def test_dropped_pulses_are_a_count_mismatch_the_link_reports(probe) -> No
     assert len(sim.fired) == 6  # the pulses were fired; the probe missed two
 
 
+async def test_a_prepared_pulse_goes_out_and_counts_as_sent_in_the_call_that_sends_it(
+    probe,
+) -> None:
+    link, sim, _ = probe
+    await link.arm("p", 2)
+    request = link.prepare_pulse(0, 40)
+    assert (link.sent, link.stats.frames_out) == (0, 2)  # COUNT? at open, ARM
+    request.send()
+    assert request.written
+    assert (link.sent, link.stats.frames_out) == (1, 3)  # before any await
+    assert link.recorder.frames()[-1].data.startswith(b"$PULSE 0 40*")
+    result = await request
+    assert (result.seq, result.count, result.sent) == (0, 1, 1)
+    assert sim.fired == [(0, 40)]
+    with pytest.raises(ValueError, match="seq"):
+        link.prepare_pulse(-1, 41)
+    assert link.sent == 1
+
+
 async def test_count_before_any_pulse_has_no_last_seq(probe) -> None:
     link, _, _ = probe
     await link.arm("p", 0)

@@ -273,6 +273,25 @@ async def test_bad_targets_never_reach_the_wire(
     assert sim.counts["targets"] == 1
 
 
+async def test_a_prepared_target_is_written_by_send_and_refused_while_down(
+    link: tuple[TcpRobotLink, Events], sim: RobotSimulator
+) -> None:
+    lnk, _ = link
+    q = (0.2, -0.3, 0.4, 0.1, 0.2, 0.3)
+    with pytest.raises(ValueError, match="J1"):
+        lnk.prepare_target(1, (math.nan, *q[1:]), 0.1)
+    prepared = lnk.prepare_target(1, q, 0.1)
+    assert not any(b'"target"' in f.data for f in lnk.recorder.frames())  # nothing yet
+    prepared.send()
+    assert b'"target"' in lnk.recorder.frames()[-1].data  # in the socket before any await
+    await until(lambda: lnk.ack_for(1) is not None, "ack of tick 1")
+    assert sim.counts["targets"] == 1
+    late = lnk.prepare_target(2, q, 0.2)
+    await lnk.close()
+    with pytest.raises(LinkDown):
+        late.send()
+
+
 def test_check_target_clamps_rounding_only() -> None:
     hi = ARM.limits[:, 1]
     q = check_target(ARM, hi + 0.5e-9)

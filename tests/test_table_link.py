@@ -489,6 +489,156 @@ async def test_other_protocol_version_is_refused(raw_controller) -> None:
         await opening
 
 
+# ------------------------------------------ prepared requests and the link's turn
+
+
+async def _open_raw(link: SerialTableLink, master: int) -> None:
+    """Open ``link`` with the test answering its PING on ``master``."""
+    opening = asyncio.create_task(link.open())
+    await _read_request(master)
+    os.write(master, wire.encode_frame(0x81, 0x00, wire.PING_REPLY.pack(1, 0)))
+    await opening
+
+
+def _setpoint_reply(seq: int, tick: int) -> bytes:
+    return wire.encode_frame(wire.reply_cmd(Cmd.SETPOINT), seq, wire.SETPOINT_REPLY.pack(tick, 0))
+
+
+async def test_a_prepared_setpoint_is_written_in_the_call_that_sends_it(raw_controller) -> None:
+    """prepare_setpoint puts nothing on the wire; send() writes the frame before it
+    returns (no await between: the daemon's three commands go out back to back)."""
+    link, master = raw_controller
+    await _open_raw(link, master)
+    request = link.prepare_setpoint(7, RAD(12.5), RAD(3.0), 0.0)
+    assert _read_some(master) == b""
+    assert not request.written
+    assert request.send() is request
+    assert request.written
+    frame = wire.FrameParser().feed(_read_some(master))  # read at once: already written
+    assert [(f.cmd, f.seq) for f in frame] == [(Cmd.SETPOINT, 1)]
+    tick, theta, omega, alpha = wire.SETPOINT.unpack(frame[0].payload)
+    assert (tick, alpha) == (7, 0.0)
+    assert theta == pytest.approx(12.5)
+    assert omega == pytest.approx(3.0)
+    os.write(master, _setpoint_reply(1, 7))
+    ack = await request
+    assert (ack.seq, ack.tick) == (1, 7)
+    assert link.stats.frames_out == 2  # the PING and the setpoint
+
+
+async def test_a_request_sent_while_another_is_in_flight_waits_its_turn(raw_controller) -> None:
+    link, master = raw_controller
+    await _open_raw(link, master)
+    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
+    second = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
+    assert first.written
+    assert not second.written
+    await asyncio.sleep(0.01)
+    assert [f.seq for f in wire.FrameParser().feed(_read_some(master))] == [1]
+    os.write(master, _setpoint_reply(1, 1))
+    assert (await first).tick == 1
+    assert [f.seq for f in wire.FrameParser().feed(await _read_request(master))] == [2]
+    assert second.written
+    os.write(master, _setpoint_reply(2, 2))
+    assert (await second).tick == 2
+
+
+async def test_a_request_waiting_for_its_turn_times_out_unsent(raw_controller) -> None:
+    """timeout_s counts from send(), the wait for the turn included: a request queued
+    behind a slow one times out "link busy, not sent", and the turn is not lost."""
+    link, master = raw_controller
+    await _open_raw(link, master)
+    link.timeout_s = 5.0
+    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
+    link.timeout_s = 0.05
+    queued = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
+    with pytest.raises(LinkTimeout, match="link busy, not sent: SETPOINT seq 2"):
+        await queued
+    assert not queued.written
+    assert link.stats.timeouts == 1
+    os.write(master, _setpoint_reply(1, 1))
+    assert (await first).tick == 1
+    assert [f.seq for f in wire.FrameParser().feed(_read_some(master))] == [1]  # never seq 2
+    third = link.prepare_encoder().send()
+    assert third.written  # the turn is free again
+    os.write(master, wire.encode_frame(0x83, 3, wire.ENCODER_REPLY.pack(1.0, 0.0, 0)))
+    assert math.degrees((await third).theta_rad) == pytest.approx(1.0)
+
+
+async def test_cancelling_a_waiting_request_passes_the_turn_on(raw_controller) -> None:
+    link, master = raw_controller
+    await _open_raw(link, master)
+    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
+    waiting = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
+    third = link.prepare_setpoint(3, 0.0, 0.0, 0.0).send()
+    waiter = asyncio.create_task(_await(waiting))
+    await asyncio.sleep(0)
+    waiter.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    _read_some(master)
+    os.write(master, _setpoint_reply(1, 1))
+    assert (await first).tick == 1
+    assert [f.seq for f in wire.FrameParser().feed(await _read_request(master))] == [3]
+    os.write(master, _setpoint_reply(3, 3))
+    assert (await third).tick == 3
+
+
+async def test_a_request_cancelled_as_its_turn_comes_passes_the_turn_on(
+    raw_controller,
+) -> None:
+    """The turn handed to a waiting request whose task is then cancelled before it runs
+    goes on to the next request instead of staying with the cancelled one."""
+    link, master = raw_controller
+    await _open_raw(link, master)
+    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
+    handed = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
+    third = link.prepare_setpoint(3, 0.0, 0.0, 0.0).send()
+    waiter = asyncio.create_task(_await(handed))
+    await asyncio.sleep(0)
+    _read_some(master)
+    os.write(master, _setpoint_reply(1, 1))
+    assert (await first).tick == 1  # the turn went to `handed`, which has not run yet
+    assert not handed.written
+    waiter.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    assert not handed.written
+    assert [f.seq for f in wire.FrameParser().feed(await _read_request(master))] == [3]
+    os.write(master, _setpoint_reply(3, 3))
+    assert (await third).tick == 3
+
+
+async def _await(request: object) -> object:
+    return await request  # type: ignore[misc]
+
+
+async def test_a_request_is_sent_once_and_awaited_after_sending(raw_controller) -> None:
+    link, master = raw_controller
+    await _open_raw(link, master)
+    request = link.prepare_encoder()
+    with pytest.raises(RuntimeError, match="before send"):
+        await request
+    request.send()
+    with pytest.raises(RuntimeError, match="sent twice"):
+        request.send()
+    os.write(master, wire.encode_frame(0x83, 1, wire.ENCODER_REPLY.pack(0.0, 0.0, 0)))
+    await request
+
+
+async def test_a_request_sent_on_a_closed_link_raises_link_down_when_awaited(
+    raw_controller,
+) -> None:
+    link, master = raw_controller
+    await _open_raw(link, master)
+    link.close()
+    request = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()  # send() itself never raises
+    assert not request.written
+    with pytest.raises(LinkDown, match="not open"):
+        await request
+    assert link.stats.frames_out == 1  # the PING only
+
+
 # ----------------------------------------------------------- opening and URLs
 
 

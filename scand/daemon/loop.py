@@ -61,7 +61,7 @@ import gc
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol
 
@@ -111,6 +111,10 @@ _POLL_FEED_S = 5e-4  # s, longest a poll (or the tick's own intake) feeds the cy
 _BACKLOG_MAX = 4096  # items taken from the bus ahead of the cycle; more wait in the bus
 #: ``acks.table`` false with this error: the table's encoder was read instead of a setpoint
 #: (its link failed, and where the table is was not known)
+ISSUE_ORDER: tuple[LinkName, ...] = ("probe", "robot", "table")
+"""The order a tick's commands are written in, back to back: the trigger first (the
+measurement's instant), the table's setpoint last (its encoder is read after it)."""
+
 TABLE_UNKNOWN = "no setpoint: reading where the table is, its link having failed"
 _SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
 
@@ -237,7 +241,7 @@ class LoopStats:
     max_late_s: float = 0.0  # s, the latest tick start
     jitter_s: deque[float] = field(init=False)  # s, tick start − deadline
     work_s: deque[float] = field(init=False)  # s, a tick's work (start to return)
-    spread_s: deque[float] = field(init=False)  # s, between the first and last command issued
+    spread_s: deque[float] = field(init=False)  # s, from the first write begun to the last done
     # s, from the tick's deadline to its last command handed to its link (a tick's commands
     # wait for the start of the tick and for a link still finishing the last one's answer)
     issued_after_s: deque[float] = field(init=False)
@@ -341,7 +345,7 @@ class BusLike(Protocol):
 class _Sent:
     """One command to one link at one tick."""
 
-    issued_s: float | None = None  # s, loop clock when it was handed to the link
+    issued_s: float | None = None  # s, loop clock once its write returned (None: not written)
     ok: bool | None = None  # acknowledged; None while in flight (robot: until its ack)
     error: str | None = None  # why not: "busy", the link's error
 
@@ -356,6 +360,7 @@ class _Issue:
     sent: dict[str, _Sent | None] = field(default_factory=dict)
     theta_measured: float | None = None  # rad, encoder after the setpoint
     tasks: list[asyncio.Task[None]] = field(default_factory=list)
+    writes_began_s: float | None = None  # s, loop clock just before the first write
 
 
 class _Lane:
@@ -568,9 +573,7 @@ class Loop:
             if not any(lane.busy for lane in self._lanes.values()):
                 break
             await asyncio.sleep(0)
-        issue = self._issue(due)
-        if issue is not None and issue.tasks:
-            await asyncio.sleep(0)  # let the three tasks write their commands now
+        issue = self._issue(due)  # the three commands are written by now
         if self._late_report is not None:  # said after the commands went out
             self._report_late(*self._late_report)
             self._late_report = None
@@ -637,8 +640,13 @@ class Loop:
     # ------------------------------------------------------------------ issuing
 
     def _issue(self, due: float) -> _Issue | None:
-        """Start the pending commands of the tick due at ``due`` (s), one task per link
-        (they run at the next await)."""
+        """Issue the pending commands of the tick due at ``due`` (s).
+
+        Each command is checked and encoded first; then the three are written back to back
+        in :data:`ISSUE_ORDER`, nothing between the writes but the writes, each stamped
+        (``_Sent.issued_s``) once its link has it; then one task per serial link waits for
+        what comes back (the robot's ack comes on its own).
+        """
         if self._pending is None:
             return None
         commands, record = self._pending
@@ -647,77 +655,108 @@ class Loop:
         st = self.stats
         st.max_omega = max(st.max_omega, abs(commands.omega))
         st.max_alpha = max(st.max_alpha, abs(commands.alpha))
-        jobs = {  # in issue order: the cheapest and most time-critical first
-            "probe": (self._probe_job if self.links.probe is not None
-                      and commands.pulse_seq is not None else None),
-            "robot": (self._robot_job if self.links.robot is not None
-                      and commands.q is not None else None),
-            "table": self._table_job if self.links.table is not None else None,
-        }
-        for name, job in jobs.items():
-            if job is None:
+        table_lost = self._table_lost
+        ready: list[tuple[str, _Sent, Any]] = []
+        for name in ISSUE_ORDER:
+            if not self._has_command(name, commands):
                 issue.sent[name] = None
                 continue
             sent = _Sent()
             issue.sent[name] = sent
-            lane = self._lanes[name]
-            if lane.busy:
+            if self._lanes[name].busy:
                 sent.ok, sent.error = False, "busy with an earlier command"
                 st.busy[name] += 1
                 continue
-            issue.tasks.append(lane.start(job(issue, sent), f"scand-{name}-{commands.tick}"))
+            try:
+                ready.append((name, sent, self._prepare(name, commands, table_lost)))
+            except ValueError as exc:
+                self._lane_failed(name, sent, exc)
+        now = self.clock.now
+        issue.writes_began_s = now()
+        for name, sent, command in ready:  # the writes, back to back
+            if name == "robot":
+                try:
+                    command.send()
+                except LinkError as exc:
+                    self._lane_failed(name, sent, exc)
+                    continue
+            elif not command.send().written:  # the link was not free: it goes when it is
+                continue
+            sent.issued_s = now()
+        for name, sent, command in ready:
+            if name == "probe":
+                job = self._probe_job(issue, sent, command)
+            elif name == "table":
+                job = self._table_job(issue, sent, command, reading_only=table_lost)
+            else:
+                continue  # the robot's target needs no task: its ack comes on its own
+            issue.tasks.append(self._lanes[name].start(job, f"scand-{name}-{commands.tick}"))
         return issue
 
-    async def _table_job(self, issue: _Issue, sent: _Sent) -> None:
+    def _has_command(self, name: str, c: Commands) -> bool:
+        """Whether link ``name`` is configured and has a command this tick."""
+        if name == "probe":
+            return self.links.probe is not None and c.pulse_seq is not None
+        if name == "robot":
+            return self.links.robot is not None and c.q is not None
+        return self.links.table is not None
+
+    def _prepare(self, name: str, c: Commands, table_lost: bool) -> Any:
+        """Link ``name``'s command of this tick (:meth:`_has_command`), checked and encoded
+        (ValueError if it cannot go)."""
+        probe, robot = self.links.probe, self.links.robot
+        if name == "probe" and probe is not None and c.pulse_seq is not None:
+            return probe.prepare_pulse(c.pulse_seq, c.tick)
+        if name == "robot" and robot is not None and c.q is not None:
+            return robot.prepare_target(c.tick, c.q.tolist(), c.tick * self.dt)
         table = self.links.table
         assert table is not None
-        c = issue.commands
-        sent.issued_s = self.clock.now()
-        if self._table_lost:
+        if table_lost:
             # the link answers again (or is tried): read where the table is instead of
             # sending a setpoint planned from where scand last commanded it
-            try:
-                reading = await table.encoder()
-            except (LinkError, ValueError) as exc:
-                self._lane_failed("table", sent, exc)
-                return
+            return table.prepare_encoder()
+        # velocity feed-forward only: the α from this tick on is planned after the
+        # setpoint goes out, and the one that led here, extrapolated by the drive until
+        # the next setpoint, speeds the table up when setpoints stop coming
+        return table.prepare_setpoint(c.tick, c.theta, c.omega, 0.0)
+
+    async def _table_job(
+        self,
+        issue: _Issue,
+        sent: _Sent,
+        request: Awaitable[Any],
+        *,
+        reading_only: bool,
+    ) -> None:
+        """Wait for the table's answer to ``request`` (a setpoint, then read the encoder;
+        ``reading_only``: the encoder reading that stood in for the setpoint)."""
+        table = self.links.table
+        assert table is not None
+        try:
+            answer = await request
+        except (LinkError, ValueError) as exc:
+            self._lane_failed("table", sent, exc)
+            return
+        if reading_only:
             sent.ok, sent.error = False, TABLE_UNKNOWN
-            issue.theta_measured = reading.theta_rad
+            issue.theta_measured = answer.theta_rad
             if self._table_lost:
-                self._table_found = reading
+                self._table_found = answer
             self._lane_ok("table")
             return
+        sent.ok = True
         try:
-            # velocity feed-forward only: the α from this tick on is planned after the
-            # setpoint goes out, and the one that led here, extrapolated by the drive until
-            # the next setpoint, speeds the table up when setpoints stop coming
-            await table.setpoint(c.tick, c.theta, c.omega, 0.0)
-            sent.ok = True
             issue.theta_measured = (await table.encoder()).theta_rad
         except (LinkError, ValueError) as exc:
             self._lane_failed("table", sent, exc)
             return
         self._lane_ok("table")
 
-    async def _robot_job(self, issue: _Issue, sent: _Sent) -> None:
-        robot = self.links.robot
-        assert robot is not None
+    async def _probe_job(self, issue: _Issue, sent: _Sent, request: Awaitable[Any]) -> None:
+        """Wait for the probe's ack of the pulse ``request``; report a pulse not registered."""
         c = issue.commands
-        assert c.q is not None
-        sent.issued_s = self.clock.now()
         try:
-            await robot.send_target(c.tick, c.q.tolist(), c.tick * self.dt)
-        except (LinkError, ValueError) as exc:
-            self._lane_failed("robot", sent, exc)
-
-    async def _probe_job(self, issue: _Issue, sent: _Sent) -> None:
-        probe = self.links.probe
-        assert probe is not None
-        c = issue.commands
-        assert c.pulse_seq is not None
-        sent.issued_s = self.clock.now()
-        try:
-            result = await probe.pulse(c.pulse_seq, c.tick)
+            result = await request
         except (LinkError, ValueError) as exc:
             self._lane_failed("probe", sent, exc)
             return
@@ -790,8 +829,8 @@ class Loop:
         record["acks"] = acks
         issued = [s.issued_s for s in issue.sent.values()
                   if s is not None and s.issued_s is not None]
-        if len(issued) > 1:
-            self.stats.spread_s.append(max(issued) - min(issued))
+        if len(issued) > 1 and issue.writes_began_s is not None:  # the writes' whole window
+            self.stats.spread_s.append(max(issued) - issue.writes_began_s)
         if issued:
             self.stats.issued_after_s.append(max(issued) - issue.due)
         probe_sent = issue.sent.get("probe")

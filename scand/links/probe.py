@@ -17,14 +17,16 @@ tally at DISARM) and returns it in
 Timeouts, stale replies, dropped lines and LinkDown behave as in the table link
 (:class:`~scand.links.serialio.RequestLink`): one request in flight, each call
 bounded by ``timeout_s``, a line with a bad checksum dropped and counted (its
-request then times out), ``ERR`` raising :class:`~scand.links.serialio.RejectedError`.
+request then times out), ``ERR`` raising :class:`~scand.links.serialio.RejectedError`;
+``prepare_pulse`` checks and encodes a pulse for a ``send()`` later, as the table's
+``prepare_setpoint``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, TypeVar, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, overload, runtime_checkable
 
 from scand.config import ProbeLinkConfig
 from scand.links import probe_wire as wire
@@ -32,6 +34,7 @@ from scand.links.errors import ProtocolError
 from scand.links.recorder import FlightRecorder
 from scand.links.serialio import (
     EventCallback,
+    Request,
     RequestLink,
     RequestStats,
     open_with_simulator,
@@ -63,7 +66,8 @@ EVENT_KINDS = (
 )
 """The ``kind`` values the probe link passes to ``on_event(kind, reason)``."""
 
-R = TypeVar("R", bound=wire.Reply)
+K = TypeVar("K", bound=wire.Reply)  # the kind of reply a request expects
+A = TypeVar("A")  # what a request answers
 
 _MAX_INT = 10**16 - 1  # the protocol's integers have at most 16 digits
 
@@ -137,6 +141,10 @@ class ProbeLink(Protocol):
 
     async def pulse(self, seq: int, tick: int) -> PulseResult:
         """Fire one trigger pulse for location ``seq`` at daemon ``tick``."""
+        ...
+
+    def prepare_pulse(self, seq: int, tick: int) -> Request[wire.Reply, PulseResult]:
+        """:meth:`pulse`'s request, checked and encoded, for ``send()`` later."""
         ...
 
     async def count(self) -> ProbeCount:
@@ -217,36 +225,48 @@ class SerialProbeLink(RequestLink[wire.Reply]):
         if not wire.PATH_ID_RE.match(path_id):
             raise ValueError(f"path id must match {wire.PATH_ID_RE.pattern}, got {path_id!r}")
         _check_int("expected_count", expected_count)
-        await self._ask(wire.Arm(path_id, expected_count), "ARM", wire.Ok)
+        await self._ask(wire.Arm(path_id, expected_count), "ARM", wire.Ok).send()
         self.path_id, self.expected, self.sent = path_id, expected_count, 0
         self._missing_reported = 0
+
+    def prepare_pulse(self, seq: int, tick: int) -> Request[wire.Reply, PulseResult]:
+        """The PULSE of :meth:`pulse`, checked and encoded: ``send()`` it, then await it.
+
+        ValueError here, and nothing on the wire, for a seq or tick outside the protocol's
+        integers.
+        """
+        _check_int("seq", seq)
+        _check_int("tick", tick)
+
+        def answer(ack: wire.PulseAck, rtt: float) -> PulseResult:
+            result = PulseResult(seq, ack.count, self.sent, rtt)
+            self._compare(result.count, f"after the pulse of seq {seq}")
+            return result
+
+        return self._ask(
+            wire.Pulse(seq, tick),
+            "PULSE",
+            wire.PulseAck,
+            answer,
+            lambda r: r.seq == seq,
+            on_sent=self._count_sent,
+        )
 
     async def pulse(self, seq: int, tick: int) -> PulseResult:
         """Fire one pulse for location ``seq`` at ``tick``; the ack carries the probe's count.
 
         The pulse counts as sent once written, whether or not its ack arrives.
         """
-        _check_int("seq", seq)
-        _check_int("tick", tick)
-        ack, rtt = await self._ask(
-            wire.Pulse(seq, tick),
-            "PULSE",
-            wire.PulseAck,
-            lambda r: r.seq == seq,
-            on_sent=self._count_sent,
-        )
-        result = PulseResult(seq, ack.count, self.sent, rtt)
-        self._compare(result.count, f"after the pulse of seq {seq}")
-        return result
+        return await self.prepare_pulse(seq, tick).send()
 
     async def count(self) -> ProbeCount:
         """The probe's count since ARM and its last registered seq."""
-        reply, _ = await self._ask(wire.CountQuery(), "COUNT?", wire.CountReply)
+        reply = await self._ask(wire.CountQuery(), "COUNT?", wire.CountReply).send()
         return ProbeCount(reply.count, reply.last_seq if reply.last_seq >= 0 else None)
 
     async def disarm(self) -> DisarmResult:
         """Disarm; return the final counts (and report a mismatch as an event)."""
-        reply, _ = await self._ask(wire.Disarm(), "DISARM", wire.DisarmReply)
+        reply = await self._ask(wire.Disarm(), "DISARM", wire.DisarmReply).send()
         result = DisarmResult(reply.count, self.sent, self.expected)
         self._compare(result.count, f"at the end of path {self.path_id}", final=True)
         self.path_id = None
@@ -254,27 +274,48 @@ class SerialProbeLink(RequestLink[wire.Reply]):
 
     # ------------------------------------------------------------------ internals
 
-    async def _ask(
+    @overload
+    def _ask(self, request: wire.Request, verb: str, kind: type[K]) -> Request[wire.Reply, K]: ...
+
+    @overload
+    def _ask(
         self,
         request: wire.Request,
         verb: str,
-        kind: type[R],
-        match: Callable[[R], bool] | None = None,
+        kind: type[K],
+        answer: Callable[[K, float], A],
+        match: Callable[[K], bool] | None = None,
         *,
         on_sent: Callable[[], None] | None = None,
-    ) -> tuple[R, float]:
-        """Send ``request``; return the reply of type ``kind`` (or raise for ``ERR``)."""
+    ) -> Request[wire.Reply, A]: ...
+
+    def _ask(
+        self,
+        request: wire.Request,
+        verb: str,
+        kind: type[K],
+        answer: Callable[[K, float], Any] | None = None,
+        match: Callable[[K], bool] | None = None,
+        *,
+        on_sent: Callable[[], None] | None = None,
+    ) -> Request[wire.Reply, Any]:
+        """``request``, answered by a reply of type ``kind`` matching ``match`` (an ``ERR``
+        raises); ``answer(reply, rtt)`` makes the answer (else the reply itself)."""
 
         def accept(reply: wire.Reply) -> bool:
             if isinstance(reply, wire.ErrorReply):
                 return reply.verb in (verb, "?")
             return isinstance(reply, kind) and (match is None or match(reply))
 
-        reply, rtt = await self._exchange(wire.request_line(request), verb, accept, on_sent=on_sent)
-        if isinstance(reply, wire.ErrorReply):
-            raise self._rejected(verb, reply.code)
-        assert isinstance(reply, kind)
-        return reply, rtt
+        def checked(reply: wire.Reply, rtt: float) -> Any:
+            if isinstance(reply, wire.ErrorReply):
+                raise self._rejected(verb, reply.code)
+            assert isinstance(reply, kind)
+            return reply if answer is None else answer(reply, rtt)
+
+        return self._request(
+            wire.request_line(request), verb, accept, checked, on_sent=on_sent
+        )
 
     def _count_sent(self) -> None:
         self.sent += 1

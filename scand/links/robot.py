@@ -47,6 +47,7 @@ __all__ = [
     "Ack",
     "ActualQ",
     "EventCallback",
+    "PreparedTarget",
     "RobotLink",
     "TcpRobotLink",
     "check_target",
@@ -116,6 +117,12 @@ class RobotLink(Protocol):
         """Write one joint target; its ack arrives later (:meth:`ack_for`)."""
         ...
 
+    def prepare_target(
+        self, tick: int, q_rad: Sequence[float], at_s: float, *, speed_scale: float = 1.0
+    ) -> PreparedTarget:
+        """:meth:`send_target`'s line, checked and encoded, for ``send()`` later."""
+        ...
+
     def latest_ack(self) -> Ack | None:
         """The most recent ack received, or None."""
         ...
@@ -135,6 +142,25 @@ class RobotLink(Protocol):
     async def close(self) -> None:
         """End the session and stop reconnecting; idempotent."""
         ...
+
+
+class PreparedTarget:
+    """One joint target, checked and encoded (:meth:`RobotLink.prepare_target`).
+
+    :meth:`send` hands its line to the socket — LinkDown while the link is down — so a
+    caller can write several commands back to back with nothing else between them.
+    """
+
+    __slots__ = ("_line", "_write", "tick")
+
+    def __init__(self, tick: int, line: bytes, write: Callable[[int, bytes], None]) -> None:
+        self.tick = tick  # the target's tick
+        self._line = line  # the encoded line, "\n" included
+        self._write = write
+
+    def send(self) -> None:
+        """Write the target now; its ack arrives later (``ack_for(tick)``)."""
+        self._write(self.tick, self._line)
 
 
 def check_target(arm: Arm, q_rad: Sequence[float]) -> tuple[float, ...]:
@@ -267,6 +293,22 @@ class TcpRobotLink:
         self._up(session)
         self._supervisor = asyncio.create_task(self._supervise(session), name="robot-link")
 
+    def prepare_target(
+        self, tick: int, q_rad: Sequence[float], at_s: float, *, speed_scale: float = 1.0
+    ) -> PreparedTarget:
+        """Target ``tick`` (joints ``q_rad`` in rad, applying at ``at_s`` s on scand's clock),
+        checked and encoded; its ``send()`` writes it.
+
+        ``ValueError`` here — and nothing on the wire — for a NaN, a length other than 6, a
+        joint outside ``arm.limits`` or ``speed_scale`` outside (0, 1].
+        """
+        if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
+            raise ValueError(f"target: tick must be an int >= 0, got {tick!r}")
+        q = check_target(self.arm, q_rad)
+        # Target's own checks refuse a non-finite at_s and a speed_scale outside (0, 1].
+        msg = wire.Target(tick=tick, q=_deg(q), at=float(at_s), speed_scale=float(speed_scale))
+        return PreparedTarget(tick, wire.encode(msg), self._send_target)
+
     async def send_target(
         self, tick: int, q_rad: Sequence[float], at_s: float, *, speed_scale: float = 1.0
     ) -> None:
@@ -277,12 +319,10 @@ class TcpRobotLink:
         length other than 6, a joint outside ``arm.limits`` or ``speed_scale`` outside
         (0, 1]; :class:`LinkDown` while the link is down.
         """
-        if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
-            raise ValueError(f"target: tick must be an int >= 0, got {tick!r}")
-        q = check_target(self.arm, q_rad)
-        # Target's own checks refuse a non-finite at_s and a speed_scale outside (0, 1].
-        msg = wire.Target(tick=tick, q=_deg(q), at=float(at_s), speed_scale=float(speed_scale))
-        self._write(msg)
+        self.prepare_target(tick, q_rad, at_s, speed_scale=speed_scale).send()
+
+    def _send_target(self, tick: int, line: bytes) -> None:
+        self._write_line(line)
         self._sent_s[tick] = self._clock()
         _trim(self._sent_s)
 
@@ -336,9 +376,11 @@ class TcpRobotLink:
             raise LinkDown(f"connect to {where}: {e.strerror or e}") from None
         framer = wire.LineFramer()
         try:
-            self._send_line(writer, wire.Hello(
+            line = wire.encode(wire.Hello(
                 version=wire.PROTOCOL_VERSION, cell=self.cell_id, client=self.client
             ))
+            writer.write(line)
+            self.recorder.record_out(line[:-1])  # frames are recorded without their "\n"
             async with asyncio.timeout(timeout_s):
                 hello = await self._await_hello(reader, framer, where)
         except TimeoutError:
@@ -522,18 +564,18 @@ class TcpRobotLink:
     # ------------------------------------------------------------------ helpers
 
     def _write(self, msg: wire.PcMessage, session: _Session | None = None) -> None:
+        self._write_line(wire.encode(msg), session)
+
+    def _write_line(self, line: bytes, session: _Session | None = None) -> None:
+        """Hand one encoded line (with its ``\n``) to the session's socket."""
         session = session or self._session
         if session is None or session.writer.is_closing():
             raise LinkDown(f"robot link to {self.host}:{self.port} is down")
-        self._send_line(session.writer, msg)
+        session.writer.write(line)
+        self.recorder.record_out(line[:-1])  # frames are recorded without their "\n"
         if session.writer.transport.get_write_buffer_size() > _MAX_WRITE_BUFFER:
             session.abort()  # the reader sees the reset and reports link_down
             raise LinkDown("controller does not read: write buffer full, connection dropped")
-
-    def _send_line(self, writer: asyncio.StreamWriter, msg: wire.PcMessage) -> None:
-        line = wire.encode(msg)
-        self.recorder.record_out(line[:-1])  # frames are recorded without their "\n"
-        writer.write(line)
 
     def _decode(self, line: bytes) -> wire.ControllerMessage | None:
         try:

@@ -24,10 +24,11 @@ Errors: a port that cannot be opened, or fails or hangs up later, raises
 stream. Nothing here raises anything outside :mod:`scand.links.errors`.
 
 :class:`RequestLink` is the request/response machinery the table and probe links
-share: one request in flight, a deadline of ``timeout_s`` for the whole call, stale
-replies dropped and counted, the flight recorder and the ``on_event`` callback; also the
-first request that checks a freshly opened port (``RequestLink._open_checked``) and the
-factories' last step, :func:`open_with_simulator`.
+share: one request in flight, a deadline of ``timeout_s`` for the whole request, stale
+replies dropped and counted, requests prepared apart from their sending (:class:`Request`:
+written in the call that sends it when the link is free), the flight recorder and the
+``on_event`` callback; also the first request that checks a freshly opened port
+(``RequestLink._open_checked``) and the factories' last step, :func:`open_with_simulator`.
 """
 
 from __future__ import annotations
@@ -38,9 +39,9 @@ import errno
 import os
 import socket
 from collections import deque
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Generator
 from dataclasses import dataclass
-from typing import Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import serial
 import serial.rs485
@@ -54,6 +55,7 @@ __all__ = [
     "EventCallback",
     "Framer",
     "RejectedError",
+    "Request",
     "SerialStream",
     "open_serial",
     "open_with_simulator",
@@ -304,13 +306,171 @@ class RequestStats:
     naks: int = 0  # requests the device refused
 
 
+class _Turn:
+    """A FIFO mutex of one link whose free turn can be taken without awaiting.
+
+    ``asyncio.Lock`` can only be taken by awaiting it; a :class:`Request` written in the
+    call that sends it needs the turn there and then, or not at all. The turn passes
+    to the waiters in the order they asked.
+    """
+
+    def __init__(self) -> None:
+        self._held = False
+        self._waiters: deque[asyncio.Future[None]] = deque()
+
+    @property
+    def held(self) -> bool:
+        """True while a request holds the turn."""
+        return self._held
+
+    def try_take(self) -> bool:
+        """Take the turn if it is free and nobody waits for it; True if taken."""
+        if self._held or self._waiters:
+            return False
+        self._held = True
+        return True
+
+    async def take(self) -> None:
+        """Wait for the turn and take it."""
+        if self.try_take():
+            return
+        waiter = asyncio.get_running_loop().create_future()
+        self._waiters.append(waiter)
+        try:
+            await waiter
+        except asyncio.CancelledError:
+            if waiter.done() and not waiter.cancelled():  # handed over, then cancelled
+                self.give()
+            else:
+                with contextlib.suppress(ValueError):
+                    self._waiters.remove(waiter)
+            raise
+
+    def give(self) -> None:
+        """Give the turn back: to the first live waiter, else free."""
+        while self._waiters:
+            waiter = self._waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(None)  # the turn stays held: it is the waiter's now
+                return
+        self._held = False
+
+
+R = TypeVar("R")
+
+
+class Request(Generic[F, R]):
+    """One request to a :class:`RequestLink`, checked and encoded, not yet written.
+
+    :meth:`send` hands it to the link: when nothing else is in flight the bytes go to
+    the OS in that very call (``written``), else when the link's turn comes. Awaiting
+    the request (after :meth:`send`) gives its answer of type ``R``, or raises what went
+    wrong: :class:`LinkDown`, :class:`LinkTimeout` (``timeout_s`` from :meth:`send`, for
+    the turn, the write and the reply), or what the link's answer check raises. A link
+    whose commands must go out together (the daemon's three each tick) prepares them
+    all, then sends them back to back.
+    """
+
+    def __init__(
+        self,
+        link: RequestLink[F],
+        data: bytes,
+        what: str,
+        accept: Callable[[F], bool],
+        answer: Callable[[F, float], R],
+        on_sent: Callable[[], None] | None = None,
+    ) -> None:
+        self._link = link
+        self._data = data
+        self.what = what  # names the request in messages ("SETPOINT seq 4")
+        self._accept = accept  # takes the reply that answers this request
+        self._answer = answer  # (reply, round trip in s) -> the request's answer
+        self._on_sent = on_sent  # runs once the bytes are written
+        self.written = False  # True once the bytes are handed to the OS
+        self._t0 = 0.0  # s, loop time just before the write
+        self._deadline = 0.0  # s, loop time by which the whole request must be done
+        self._stream: SerialStream[F] | None = None  # the stream written to
+        self._error: LinkDown | None = None  # a failed write in send()
+        self._holds_turn = False
+        self._task: asyncio.Task[R] | None = None
+
+    def send(self) -> Request[F, R]:
+        """Hand the request to the link (once); never raises: failures come with the answer."""
+        if self._task is not None:
+            raise RuntimeError(f"{self.what} sent twice")
+        loop = asyncio.get_running_loop()
+        self._deadline = loop.time() + self._link.timeout_s
+        if self._link._turn.try_take():
+            self._holds_turn = True
+            try:
+                self._write(loop)
+            except LinkDown as exc:
+                self._error = exc
+        self._task = loop.create_task(self._finish(), name=f"{self._link.device} {self.what}")
+        self._task.add_done_callback(self._release)  # before any awaiter's wake-up
+        return self
+
+    def __await__(self) -> Generator[Any, None, R]:
+        if self._task is None:
+            raise RuntimeError(f"{self.what} awaited before send()")
+        return self._task.__await__()
+
+    def _write(self, loop: asyncio.AbstractEventLoop) -> None:
+        link = self._link
+        stream = link._live_stream()
+        if stale := stream.discard_frames():
+            link._stale(stale, "left over before the request")
+        self._t0 = loop.time()
+        stream.write(self._data)
+        self.written = True
+        self._stream = stream
+        link.recorder.record_out(self._data)
+        link.stats.frames_out += 1
+        if self._on_sent is not None:
+            self._on_sent()
+
+    async def _finish(self) -> R:
+        link = self._link
+        loop = asyncio.get_running_loop()
+        try:
+            async with asyncio.timeout_at(self._deadline):
+                if self._error is not None:
+                    raise self._error
+                if not self._holds_turn:
+                    await link._turn.take()
+                    self._holds_turn = True
+                    self._write(loop)
+                stream = self._stream
+                assert stream is not None
+                while not self._accept(reply := await stream.read_frame()):
+                    link._stale(1, f"{reply!r} while waiting for the reply to {self.what}")
+                rtt = loop.time() - self._t0
+        except TimeoutError:
+            link.stats.timeouts += 1
+            lost = "no reply to" if self.written else "link busy, not sent:"
+            reason = f"{lost} {self.what} within {link.timeout_s:g} s"
+            link.recorder.note(reason)
+            link._event("timeout", reason)
+            raise LinkTimeout(f"{link.device} {link.url}: {reason}") from None
+        except LinkDown as exc:  # reported by _port_failed when the port failed
+            link.recorder.note(str(exc))
+            raise
+        return self._answer(reply, rtt)
+
+    def _release(self, _task: asyncio.Task[R]) -> None:
+        if self._holds_turn:
+            self._holds_turn = False
+            self._link._turn.give()
+
+
 class RequestLink(Generic[F]):
     """One request in flight at a time over a :class:`SerialStream` (base of the links).
 
     ``device`` names the link in messages and the recorder (``"table"``, ``"probe"``);
-    ``timeout_s`` bounds each whole call: waiting for the link, writing, the reply.
-    A subclass opens its stream with :meth:`_open_stream` and asks with
-    :meth:`_exchange`; its framer reports drops through :meth:`_dropped`.
+    ``timeout_s`` bounds each whole request: waiting for the link, writing, the reply.
+    A subclass opens its stream with :meth:`_open_stream`, prepares its requests with
+    :meth:`_request` (a :class:`Request`: sent now or later, then awaited) and reports
+    its framer's drops through :meth:`_dropped`.
     """
 
     def __init__(
@@ -330,7 +490,7 @@ class RequestLink(Generic[F]):
         self.recorder = recorder if recorder is not None else FlightRecorder(device)
         self._on_event = on_event
         self._stream: SerialStream[F] | None = None
-        self._lock = asyncio.Lock()
+        self._turn = _Turn()  # one request in flight
         self._log = structlog.get_logger(f"scand.links.{device}").bind(url=url)
 
     @property
@@ -374,47 +534,22 @@ class RequestLink(Generic[F]):
         self.recorder.note(message)
         self._event("link_down", message)
 
-    async def _exchange(
+    def _request(
         self,
         data: bytes,
         what: str,
         accept: Callable[[F], bool],
+        answer: Callable[[F, float], R],
         *,
         on_sent: Callable[[], None] | None = None,
-    ) -> tuple[F, float]:
-        """Write ``data``; return the first reply ``accept`` takes and the round trip (s).
+    ) -> Request[F, R]:
+        """A request writing ``data``, answered by the first reply ``accept`` takes.
 
-        Replies ``accept`` refuses are stale (dropped, counted). ``on_sent`` runs once
-        the request is written. LinkTimeout when no reply comes within ``timeout_s``;
-        LinkDown when the port is closed or fails.
+        Replies ``accept`` refuses are stale (dropped, counted). ``answer(reply, rtt)``
+        turns the reply and the round trip (s) into the request's answer; ``on_sent``
+        runs once the request is written.
         """
-        loop = asyncio.get_running_loop()
-        sent = False
-        try:
-            async with asyncio.timeout(self.timeout_s), self._lock:
-                stream = self._live_stream()
-                if stale := stream.discard_frames():
-                    self._stale(stale, "left over before the request")
-                t0 = loop.time()
-                stream.write(data)
-                sent = True
-                self.recorder.record_out(data)
-                self.stats.frames_out += 1
-                if on_sent is not None:
-                    on_sent()
-                while not accept(reply := await stream.read_frame()):
-                    self._stale(1, f"{reply!r} while waiting for the reply to {what}")
-                return reply, loop.time() - t0
-        except TimeoutError:
-            self.stats.timeouts += 1
-            lost = "no reply to" if sent else "link busy, not sent:"
-            reason = f"{lost} {what} within {self.timeout_s:g} s"
-            self.recorder.note(reason)
-            self._event("timeout", reason)
-            raise LinkTimeout(f"{self.device} {self.url}: {reason}") from None
-        except LinkDown as exc:  # reported by _port_failed when the port failed
-            self.recorder.note(str(exc))
-            raise
+        return Request(self, data, what, accept, answer, on_sent)
 
     def _rejected(self, what: str, code: str) -> RejectedError:
         """Count and report a refusal; return the error to raise."""

@@ -7,8 +7,8 @@ wire protocol is in :mod:`scand.links.table_wire` and ``docs/protocols.md``.
 
 Units: rad, rad/s, rad/s² in this API; deg, deg/s, deg/s² on the wire; times in s.
 
-One request is in flight at a time (an ``asyncio.Lock``); each call waits at most
-``timeout_s`` in all — for the lock, the write and the reply — then raises
+One request is in flight at a time (the link's turn); each request waits at most
+``timeout_s`` in all — for the turn, the write and the reply — then raises
 :class:`~scand.links.errors.LinkTimeout`. Replies are matched by sequence number:
 a late reply to an earlier, timed-out request is dropped and counted as stale.
 Frames with a bad CRC, LEN or escape, cut-short frames and garbage are dropped and
@@ -17,6 +17,10 @@ reported as ``"dropped"`` events; the request they belonged to then times out.
 :class:`~scand.links.errors.ProtocolError` is raised only for a reply with a good
 CRC that cannot be used (wrong command or payload for the request). A NAK raises
 :class:`~scand.links.serialio.RejectedError` with the code's name.
+
+``prepare_setpoint`` and ``prepare_encoder`` check and encode a request without writing it
+(a :class:`~scand.links.serialio.Request`): its ``send()`` writes it in that call when the
+link is free, so the daemon writes its three commands of a tick back to back.
 
 The link never retries and never reconnects by itself: after
 :class:`~scand.links.errors.LinkDown` (port failed or closed) every call raises
@@ -27,8 +31,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, TypeVar, runtime_checkable
 
 from scand.config import TableLinkConfig
 from scand.links import table_wire as wire
@@ -36,6 +41,7 @@ from scand.links.errors import ProtocolError
 from scand.links.recorder import FlightRecorder
 from scand.links.serialio import (
     EventCallback,
+    Request,
     RequestLink,
     RequestStats,
     open_with_simulator,
@@ -60,6 +66,8 @@ EVENT_KINDS = ("link_up", "link_down", "timeout", "dropped", "stale", "nak")
 """The ``kind`` values the table link passes to ``on_event(kind, reason)``."""
 
 _TICK_MAX = 2**32 - 1
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +124,16 @@ class TableLink(Protocol):
 
     async def encoder(self) -> EncoderReading:
         """Read the encoder angle, speed and status."""
+        ...
+
+    def prepare_setpoint(
+        self, tick: int, theta_rad: float, omega_rad_s: float, alpha_rad_s2: float
+    ) -> Request[wire.Frame, Ack]:
+        """:meth:`setpoint`'s request, checked and encoded, for ``send()`` later."""
+        ...
+
+    def prepare_encoder(self) -> Request[wire.Frame, EncoderReading]:
+        """:meth:`encoder`'s request, encoded, for ``send()`` later."""
         ...
 
     async def stop(self) -> Ack:
@@ -178,15 +196,42 @@ class SerialTableLink(RequestLink[wire.Frame]):
 
     async def ping(self) -> Ack:
         """Check the controller answers; ProtocolError if it speaks another version."""
-        frame, rtt = await self._request(Cmd.PING)
-        version, flags = wire.unpack(wire.PING_REPLY, frame.payload, "PING reply")
-        if version != wire.PROTOCOL_VERSION:
-            raise ProtocolError(
-                f"table {self.url}: controller speaks protocol {version}, "
-                f"this link {wire.PROTOCOL_VERSION}"
-            )
-        self.protocol_version = int(version)
-        return Ack(frame.seq, TableFlags(flags), rtt)
+
+        def answer(frame: wire.Frame, rtt: float) -> Ack:
+            version, flags = wire.unpack(wire.PING_REPLY, frame.payload, "PING reply")
+            if version != wire.PROTOCOL_VERSION:
+                raise ProtocolError(
+                    f"table {self.url}: controller speaks protocol {version}, "
+                    f"this link {wire.PROTOCOL_VERSION}"
+                )
+            self.protocol_version = int(version)
+            return Ack(frame.seq, TableFlags(flags), rtt)
+
+        return await self._table_request(Cmd.PING, b"", answer).send()
+
+    def prepare_setpoint(
+        self, tick: int, theta_rad: float, omega_rad_s: float, alpha_rad_s2: float
+    ) -> Request[wire.Frame, Ack]:
+        """The SETPOINT of :meth:`setpoint`, checked and encoded: ``send()`` it, await it.
+
+        ValueError here, and nothing on the wire, for a tick outside 0..2³²−1 or a value
+        that is not finite.
+        """
+        values = (theta_rad, omega_rad_s, alpha_rad_s2)
+        if not 0 <= tick <= _TICK_MAX:
+            raise ValueError(f"tick must lie in 0..{_TICK_MAX}, got {tick}")
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"setpoint values must be finite, got {values}")
+        payload = wire.SETPOINT.pack(tick, *(math.degrees(v) for v in values))
+
+        def answer(frame: wire.Frame, rtt: float) -> Ack:
+            echoed, flags = wire.unpack(wire.SETPOINT_REPLY, frame.payload, "SETPOINT reply")
+            if echoed != tick:
+                why = f"SETPOINT reply echoes tick {echoed}, sent {tick}"
+                raise ProtocolError(f"table {self.url}: {why}")
+            return Ack(frame.seq, TableFlags(flags), rtt, int(echoed))
+
+        return self._table_request(Cmd.SETPOINT, payload, answer)
 
     async def setpoint(
         self, tick: int, theta_rad: float, omega_rad_s: float, alpha_rad_s2: float
@@ -196,31 +241,29 @@ class SerialTableLink(RequestLink[wire.Frame]):
         The controller clips the feed-forward to its own limits and tracks within them.
         ValueError for a tick outside 0..2³²−1 or a value that is not finite.
         """
-        values = (theta_rad, omega_rad_s, alpha_rad_s2)
-        if not 0 <= tick <= _TICK_MAX:
-            raise ValueError(f"tick must lie in 0..{_TICK_MAX}, got {tick}")
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"setpoint values must be finite, got {values}")
-        payload = wire.SETPOINT.pack(tick, *(math.degrees(v) for v in values))
-        frame, rtt = await self._request(Cmd.SETPOINT, payload)
-        echoed, flags = wire.unpack(wire.SETPOINT_REPLY, frame.payload, "SETPOINT reply")
-        if echoed != tick:
-            why = f"SETPOINT reply echoes tick {echoed}, sent {tick}"
-            raise ProtocolError(f"table {self.url}: {why}")
-        return Ack(frame.seq, TableFlags(flags), rtt, int(echoed))
+        return await self.prepare_setpoint(tick, theta_rad, omega_rad_s, alpha_rad_s2).send()
+
+    def prepare_encoder(self) -> Request[wire.Frame, EncoderReading]:
+        """The ENCODER request of :meth:`encoder`, encoded: ``send()`` it, await it."""
+
+        def answer(frame: wire.Frame, rtt: float) -> EncoderReading:
+            received_s = asyncio.get_running_loop().time()
+            theta, omega, flags = wire.unpack(
+                wire.ENCODER_REPLY, frame.payload, "ENCODER reply"
+            )
+            return EncoderReading(
+                theta_rad=math.radians(theta),
+                omega_rad_s=math.radians(omega),
+                flags=TableFlags(flags),
+                t_s=received_s - rtt / 2,
+                age_s=rtt / 2,
+            )
+
+        return self._table_request(Cmd.ENCODER, b"", answer)
 
     async def encoder(self) -> EncoderReading:
         """Read the encoder: angle (rad, unwrapped), speed (rad/s), flags, timing."""
-        frame, rtt = await self._request(Cmd.ENCODER)
-        received_s = asyncio.get_running_loop().time()
-        theta, omega, flags = wire.unpack(wire.ENCODER_REPLY, frame.payload, "ENCODER reply")
-        return EncoderReading(
-            theta_rad=math.radians(theta),
-            omega_rad_s=math.radians(omega),
-            flags=TableFlags(flags),
-            t_s=received_s - rtt / 2,
-            age_s=rtt / 2,
-        )
+        return await self.prepare_encoder().send()
 
     async def stop(self) -> Ack:
         """Have the table decelerate to rest at the hardware α_max; acked at once.
@@ -228,29 +271,41 @@ class SerialTableLink(RequestLink[wire.Frame]):
         Poll :meth:`encoder` for the end of the motion (MOVING clears). A later
         :meth:`setpoint` resumes tracking.
         """
-        frame, rtt = await self._request(Cmd.STOP)
-        (flags,) = wire.unpack(wire.STOP_REPLY, frame.payload, "STOP reply")
-        return Ack(frame.seq, TableFlags(flags), rtt)
 
-    async def _request(self, cmd: Cmd, payload: bytes = b"") -> tuple[wire.Frame, float]:
-        """Send one request; return its reply frame (matched by seq) and the round trip (s)."""
+        def answer(frame: wire.Frame, rtt: float) -> Ack:
+            (flags,) = wire.unpack(wire.STOP_REPLY, frame.payload, "STOP reply")
+            return Ack(frame.seq, TableFlags(flags), rtt)
+
+        return await self._table_request(Cmd.STOP, b"", answer).send()
+
+    def _table_request(
+        self, cmd: Cmd, payload: bytes, answer: Callable[[wire.Frame, float], T]
+    ) -> Request[wire.Frame, T]:
+        """One request (matched by seq) whose reply ``answer(frame, rtt)`` decodes once
+        it is known to be the command's own reply (a NAK raises RejectedError)."""
         seq = self._seq
         self._seq = (seq + 1) & 0xFF
-        frame, rtt = await self._exchange(
-            wire.encode_frame(cmd, seq, payload), f"{cmd.name} seq {seq}", lambda f: f.seq == seq
-        )
-        if frame.cmd == wire.reply_cmd(cmd):
-            return frame, rtt
-        if frame.cmd == Cmd.NAK:
-            _, code = wire.unpack(wire.NAK_REPLY, frame.payload, "NAK")
-            try:
-                name = NakCode(code).name
-            except ValueError:
-                name = f"code {code}"
-            raise self._rejected(cmd.name, name)
-        raise ProtocolError(
-            f"table {self.url}: reply 0x{frame.cmd:02X} to {cmd.name}, "
-            f"expected 0x{wire.reply_cmd(cmd):02X} or NAK"
+
+        def checked(frame: wire.Frame, rtt: float) -> T:
+            if frame.cmd == wire.reply_cmd(cmd):
+                return answer(frame, rtt)
+            if frame.cmd == Cmd.NAK:
+                _, code = wire.unpack(wire.NAK_REPLY, frame.payload, "NAK")
+                try:
+                    name = NakCode(code).name
+                except ValueError:
+                    name = f"code {code}"
+                raise self._rejected(cmd.name, name)
+            raise ProtocolError(
+                f"table {self.url}: reply 0x{frame.cmd:02X} to {cmd.name}, "
+                f"expected 0x{wire.reply_cmd(cmd):02X} or NAK"
+            )
+
+        return self._request(
+            wire.encode_frame(cmd, seq, payload),
+            f"{cmd.name} seq {seq}",
+            lambda f: f.seq == seq,
+            checked,
         )
 
 
