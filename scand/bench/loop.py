@@ -439,8 +439,9 @@ def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
     def noted_record(issue: Any, nxt: Any) -> None:
         issued = [v.issued_s for v in issue.sent.values()
                   if v is not None and v.issued_s is not None]
-        if len(issued) > 1 and max(issued) - min(issued) > spread_max:
-            out["spread"].append((min(issued), max(issued)))
+        began = issue.writes_began_s  # the window LoopStats.spread_s measures
+        if len(issued) > 1 and began is not None and max(issued) - began > spread_max:
+            out["spread"].append((began, max(issued)))
         publish(issue, nxt)
 
     def noted_miss(ctx: Any, why: str) -> Any:
