@@ -11,6 +11,7 @@ file descriptor behind.
 from __future__ import annotations
 
 import asyncio
+import gc
 import itertools
 import math
 import os
@@ -637,6 +638,28 @@ async def test_a_request_sent_on_a_closed_link_raises_link_down_when_awaited(
     with pytest.raises(LinkDown, match="not open"):
         await request
     assert link.stats.frames_out == 1  # the PING only
+
+
+async def test_a_failed_request_nobody_awaits_is_not_an_unretrieved_task_error(
+    raw_controller,
+) -> None:
+    """A request whose awaiter went away (a cancelled lane) fails quietly: asyncio does
+    not log "Task exception was never retrieved" for it."""
+    link, master = raw_controller
+    await _open_raw(link, master)
+    link.close()
+    reported: list[dict[str, object]] = []
+    loop = asyncio.get_running_loop()
+    loop.set_exception_handler(lambda _loop, context: reported.append(context))
+    try:
+        request = link.prepare_encoder().send()
+        await asyncio.sleep(0.01)  # its task ran and failed (LinkDown)
+        del request
+        gc.collect()
+        await asyncio.sleep(0)
+    finally:
+        loop.set_exception_handler(None)
+    assert reported == []
 
 
 # ----------------------------------------------------------- opening and URLs

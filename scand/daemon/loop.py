@@ -109,12 +109,13 @@ _VIRTUAL_BATCH = 32  # columns a prefetch batch computes on a virtual clock
 _FEED_CHUNK = 16  # items fed into the cycle at a time (~0.25 ms for 16 locations)
 _POLL_FEED_S = 5e-4  # s, longest a poll (or the tick's own intake) feeds the cycle
 _BACKLOG_MAX = 4096  # items taken from the bus ahead of the cycle; more wait in the bus
-#: ``acks.table`` false with this error: the table's encoder was read instead of a setpoint
-#: (its link failed, and where the table is was not known)
+
 ISSUE_ORDER: tuple[LinkName, ...] = ("probe", "robot", "table")
 """The order a tick's commands are written in, back to back: the trigger first (the
 measurement's instant), the table's setpoint last (its encoder is read after it)."""
 
+#: ``acks.table`` false with this error: the table's encoder was read instead of a setpoint
+#: (its link failed, and where the table is was not known)
 TABLE_UNKNOWN = "no setpoint: reading where the table is, its link having failed"
 _SETTLE_YIELDS = 4  # loop iterations a busy link gets at a deadline to finish (no waiting)
 
@@ -345,7 +346,7 @@ class BusLike(Protocol):
 class _Sent:
     """One command to one link at one tick."""
 
-    issued_s: float | None = None  # s, loop clock once its write returned (None: not written)
+    issued_s: float | None = None  # s, loop clock once written (None: not in the issue's call)
     ok: bool | None = None  # acknowledged; None while in flight (robot: until its ack)
     error: str | None = None  # why not: "busy", the link's error
 

@@ -318,11 +318,6 @@ class _Turn:
         self._held = False
         self._waiters: deque[asyncio.Future[None]] = deque()
 
-    @property
-    def held(self) -> bool:
-        """True while a request holds the turn."""
-        return self._held
-
     def try_take(self) -> bool:
         """Take the turn if it is free and nobody waits for it; True if taken."""
         if self._held or self._waiters:
@@ -457,10 +452,12 @@ class Request(Generic[F, R]):
             raise
         return self._answer(reply, rtt)
 
-    def _release(self, _task: asyncio.Task[R]) -> None:
+    def _release(self, task: asyncio.Task[R]) -> None:
         if self._holds_turn:
             self._holds_turn = False
             self._link._turn.give()
+        if not task.cancelled():
+            task.exception()  # marked retrieved: its failure is for whoever awaits it, if any
 
 
 class RequestLink(Generic[F]):
