@@ -566,45 +566,26 @@ async def test_a_request_waiting_for_its_turn_times_out_unsent(raw_controller) -
     assert math.degrees((await third).theta_rad) == pytest.approx(1.0)
 
 
-async def test_cancelling_a_waiting_request_passes_the_turn_on(raw_controller) -> None:
+@pytest.mark.parametrize("when", ["while it waits", "as its turn comes"])
+async def test_a_cancelled_request_passes_the_turn_on(raw_controller, when: str) -> None:
+    """A request cancelled while it waits for the turn, or once the turn was handed to it
+    but before it ran, passes the turn on to the next request instead of keeping it."""
     link, master = raw_controller
     await _open_raw(link, master)
-    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
-    waiting = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
-    third = link.prepare_setpoint(3, 0.0, 0.0, 0.0).send()
-    waiter = asyncio.create_task(_await(waiting))
+    first, middle, third = [link.prepare_setpoint(t, 0.0, 0.0, 0.0).send() for t in (1, 2, 3)]
+    waiter = asyncio.create_task(_await(middle))
     await asyncio.sleep(0)
-    waiter.cancel()
-    with pytest.raises(asyncio.CancelledError):
-        await waiter
     _read_some(master)
+    if when == "while it waits":
+        waiter.cancel()
     os.write(master, _setpoint_reply(1, 1))
     assert (await first).tick == 1
-    assert [f.seq for f in wire.FrameParser().feed(await _read_request(master))] == [3]
-    os.write(master, _setpoint_reply(3, 3))
-    assert (await third).tick == 3
-
-
-async def test_a_request_cancelled_as_its_turn_comes_passes_the_turn_on(
-    raw_controller,
-) -> None:
-    """The turn handed to a waiting request whose task is then cancelled before it runs
-    goes on to the next request instead of staying with the cancelled one."""
-    link, master = raw_controller
-    await _open_raw(link, master)
-    first = link.prepare_setpoint(1, 0.0, 0.0, 0.0).send()
-    handed = link.prepare_setpoint(2, 0.0, 0.0, 0.0).send()
-    third = link.prepare_setpoint(3, 0.0, 0.0, 0.0).send()
-    waiter = asyncio.create_task(_await(handed))
-    await asyncio.sleep(0)
-    _read_some(master)
-    os.write(master, _setpoint_reply(1, 1))
-    assert (await first).tick == 1  # the turn went to `handed`, which has not run yet
-    assert not handed.written
-    waiter.cancel()
+    if when == "as its turn comes":  # the turn went to `middle`, which has not run yet
+        assert not middle.written
+        waiter.cancel()
     with pytest.raises(asyncio.CancelledError):
         await waiter
-    assert not handed.written
+    assert not middle.written
     assert [f.seq for f in wire.FrameParser().feed(await _read_request(master))] == [3]
     os.write(master, _setpoint_reply(3, 3))
     assert (await third).tick == 3
