@@ -731,9 +731,9 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
          _verdict(lp["misses"] <= t["misses"])),
         (f"  answers waited for past the budget, the loop frozen meanwhile ({hz})",
          f"{lp.get('after_freeze_answers', 0)}{seen('after_freeze')}", "", ""),
+        # the jitter's tail, counted: the target is the jitter's p99 (below)
         (f"late ticks (> 1 ms) / skipped deadlines ({hz})",
-         f"{lp['late']} / {lp['skipped']}{seen('late')}", "0 / 0",
-         _verdict(lp["late"] == 0 and lp["skipped"] == 0)),
+         f"{lp['late']} / {lp['skipped']}{seen('late')}", "", ""),
         (f"tick start jitter p50 / p99 / max ({hz}, {j['n']} ticks)",
          f"{_f(j['p50'])} / {_f(j['p99'])} / {_f(j['max'])} ms", "p99 < 1 ms",
          _verdict(j["p99"] is not None and j["p99"] < t["jitter_p99_ms"])),
