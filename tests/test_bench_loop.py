@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from scand.bench import loop as bench_loop
+from scand.bench import threadtime
 from scand.cli import main
 from scand.commands.bench import register
 from scand.config import load_config
@@ -127,6 +128,14 @@ def test_the_benchmark_counts_outliers_with_the_stalls_the_witness_saw(
     for what, counted in (("miss", loop["misses"]), ("late", loop["late"])):
         assert 0 <= stalls[what]["in_stalls"] <= stalls[what]["n"] <= counted, what
     assert 0 <= stalls["spread"]["in_stalls"] <= stalls["spread"]["n"]
+    assert 0 <= stalls["slow_step"]["in_stalls"] <= stalls["slow_step"]["n"]
+    threads = loop["threads"]  # where the loop's / planner's thread was in those
+    assert set(threads) == {"spread", "slow_step"}
+    for what, c in threads.items():
+        if threadtime.available():  # each one read
+            assert c["n"] == stalls[what]["n"], what
+        assert sum(c["by_cause"].values()) == c["n"], what
+        assert all(0 <= c["clear_by_cause"][k] <= n for k, n in c["by_cause"].items()), what
     assert "outliers" not in loop  # the raw intervals stay out of the JSON
     assert "puts" not in loop
     assert figures["witness"]["cpus"]

@@ -68,8 +68,10 @@ import os
 import random
 import resource
 import sys
+import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import msgspec
@@ -416,33 +418,64 @@ def _hook_arrivals(running: Any) -> dict[str, dict[int, float]]:
     return stamps
 
 
-def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
-    """Wrap the loop's ``_account_lateness`` and ``_publish_record`` and the runner's
-    ``_missed`` and ``ask`` (instance attributes, the classes untouched) to note when each
-    late tick, each tick whose commands spread over more than the target, each miss and
-    each answer waited for past its budget for a freeze of the loop happened:
-    ``(t0, t1)`` intervals (s, ``time.perf_counter``: CLOCK_MONOTONIC on Linux, as the
-    stall witness's) in which whatever made it must have happened."""
+@dataclass
+class _Outliers:
+    """What :func:`_hook_outliers` notes: ``(t0, t1)`` intervals (s, ``time.perf_counter``:
+    CLOCK_MONOTONIC on Linux, as the stall witness's) per kind, and for the kinds a thread's
+    counters were read around (``"spread"``, ``"slow_step"``), where that thread's time went
+    (:class:`~scand.bench.threadtime.Stretch`, one per interval, in the same order)."""
+
+    intervals: dict[str, list[tuple[float, float]]]
+    stretches: dict[str, list[Any]]
+
+
+def _hook_outliers(running: Any) -> _Outliers:
+    """Wrap the loop's ``_account_lateness`` and ``_issue``, the runner's ``_missed`` and
+    ``ask`` and the planner's ``step`` (instance attributes, the classes untouched) to note
+    when each late tick, each tick whose commands spread over more than the target, each
+    miss, each answer waited for past its budget for a freeze of the loop and each planner
+    step that ran past its budget happened: intervals in which whatever made it must have
+    happened. Around each tick's issue (the loop's thread) and each planner step (the
+    planner's), the thread's scheduler counters are read where the kernel has them
+    (:mod:`scand.bench.threadtime`: a few µs a reading), for the spreads and the slow steps."""
+    from scand.bench import threadtime
+
     loop, runner = running.loop, running.runner
     dt, late_after = loop.dt, loop.options.late_after_s
     spread_max = TARGETS["spread_max_ms"] * 1e-3
-    out: dict[str, list[tuple[float, float]]] = {"late": [], "spread": [], "miss": [],
-                                                 "after_freeze": []}
-    account, publish, missed = loop._account_lateness, loop._publish_record, runner._missed
-    ask = runner.ask
+    out: dict[str, list[tuple[float, float]]] = {
+        "late": [], "spread": [], "miss": [], "after_freeze": [], "slow_step": []}
+    stretches: dict[str, list[Any]] = {"spread": [], "slow_step": []}
+    account, issue_now, missed = loop._account_lateness, loop._issue, runner._missed
+    ask, step = runner.ask, runner.planner.step
+    counters = threadtime.available()
+    clocks = threading.local()  # one ThreadClock per thread: its files are its own
+
+    def read() -> Any:
+        if not counters:
+            return None
+        clock = getattr(clocks, "clock", None)
+        if clock is None:
+            clock = clocks.clock = threadtime.ThreadClock()
+        return clock.read()
 
     def noted_lateness(start: float, due: float) -> float:
         if start - due > late_after:  # the previous tick's work, or this wake-up
             out["late"].append((due - dt, start))
         return account(start, due)
 
-    def noted_record(issue: Any, nxt: Any) -> None:
-        issued = [v.issued_s for v in issue.sent.values()
-                  if v is not None and v.issued_s is not None]
-        began = issue.writes_began_s  # the window LoopStats.spread_s measures
+    def noted_issue(due: float) -> Any:
+        before = read()
+        issue = issue_now(due)
+        began = None if issue is None else issue.writes_began_s  # as LoopStats.spread_s
+        issued = [] if issue is None else [v.issued_s for v in issue.sent.values()
+                                           if v is not None and v.issued_s is not None]
         if len(issued) > 1 and began is not None and max(issued) - began > spread_max:
             out["spread"].append((began, max(issued)))
-        publish(issue, nxt)
+            after = read()
+            stretches["spread"].append(
+                None if before is None else threadtime.stretch(before, after))
+        return issue
 
     def noted_miss(ctx: Any, why: str) -> Any:
         now = time.perf_counter()
@@ -457,11 +490,49 @@ def _hook_outliers(running: Any) -> dict[str, list[tuple[float, float]]]:
             out["after_freeze"].append((t0, time.perf_counter()))
         return answer
 
+    def noted_step(ctx: Any) -> Any:  # the planner's thread
+        before, t0 = read(), time.perf_counter()
+        try:
+            return step(ctx)
+        finally:
+            t1 = time.perf_counter()
+            if math.isfinite(ctx.deadline_s) and t1 - t0 > ctx.deadline_s:
+                after = read()
+                out["slow_step"].append((t0, t1))
+                stretches["slow_step"].append(
+                    None if before is None else threadtime.stretch(before, after))
+
     loop._account_lateness = noted_lateness
-    loop._publish_record = noted_record
+    loop._issue = noted_issue
     runner._missed = noted_miss
     runner.ask = noted_ask
-    return out
+    runner.planner.step = noted_step
+    return _Outliers(out, stretches)
+
+
+def _causes(intervals: Sequence[tuple[float, float]], stretches: Sequence[Any],
+            stalls: Sequence[Any], t0: float, t1: float) -> dict[str, Any]:
+    """Of the ``intervals`` inside [``t0``, ``t1``] with their thread's ``stretches``: how
+    many each cause (:data:`~scand.bench.threadtime.CAUSES`) took most of, over all and over
+    those clear of the witness's stalls, and the ms each cause took in all."""
+    from scand.bench.threadtime import CAUSES
+    from scand.bench.witness import overlapping
+
+    every = dict.fromkeys(CAUSES, 0)
+    clear = dict.fromkeys(CAUSES, 0)
+    ms = dict.fromkeys(CAUSES, 0.0)
+    read = 0
+    for (a, b), st in zip(intervals, stretches, strict=True):
+        if st is None or not t0 <= b <= t1:
+            continue
+        read += 1
+        every[st.cause] += 1
+        if not overlapping(stalls, a, b):
+            clear[st.cause] += 1
+        for cause, s in zip(CAUSES, (st.ran_s, st.waited_s, st.slept_s, st.unaccounted_s),
+                            strict=True):
+            ms[cause] += s * 1e3
+    return {"n": read, "by_cause": every, "clear_by_cause": clear, "ms": ms}
 
 
 def _attribute(intervals: Sequence[tuple[float, float]], stalls: Sequence[Any],
@@ -681,19 +752,24 @@ def measure(config_path: str | None, *, ticks: int, rate_hz: float, cpu_seconds:
         part = figures.get(key)
         if part is None:
             continue
-        outliers = part.pop("outliers") or {}  # the raw intervals stay out of the figures
+        outliers = part.pop("outliers")  # the raw intervals stay out of the figures
         puts = part.pop("puts")
-        if stalls is None:
+        t0, t1 = part["window_s"]
+        if outliers is not None:
+            part["threads"] = {
+                what: _causes(outliers.intervals[what], st, stalls or (), t0, t1)
+                for what, st in outliers.stretches.items()}
+        if stalls is None or outliers is None:
             continue
         part["zenoh_ms"]["accepted_stalls"] = _clear_of_stalls(
             puts, stalls, TARGETS["zenoh_p99_ms"] * 1e-3)
-        t0, t1 = part["window_s"]
         seen = [st for st in stalls if t0 <= st.t <= t1]
         part["stalls"] = {
             "n": len(seen),
             "max_ms": max((st.duration_s for st in seen), default=0.0) * 1e3,
             "total_ms": sum(st.duration_s for st in seen) * 1e3,
-            **{what: _attribute(iv, stalls, t0, t1) for what, iv in outliers.items()}}
+            **{what: _attribute(iv, stalls, t0, t1)
+               for what, iv in outliers.intervals.items()}}
     return figures
 
 
@@ -706,6 +782,27 @@ def _f(value: float | None, fmt: str = ".3f") -> str:
 
 def _verdict(ok: bool) -> str:
     return "met" if ok else "MISSED"
+
+
+_CAUSE_NAMES = {"ran": "ran", "waited": "waited for a CPU", "slept": "slept",
+                "unaccounted": "unaccounted"}
+
+
+def _thread_rows(part: dict[str, Any], what: str, label: str, witnessed: bool
+                 ) -> list[tuple[str, str, str, str]]:
+    """The row saying where a thread's time went in the ``what`` outliers (none before
+    session 9's figures, or where the kernel has no per-thread counters)."""
+    c = part.get("threads", {}).get(what)
+    if not c or not c["n"]:
+        return []
+
+    def counts(by: dict[str, int]) -> str:
+        return ", ".join(f"{by[k]} {_CAUSE_NAMES[k]}" for k in _CAUSE_NAMES)
+
+    value = f"{c['n']}, mostly: {counts(c['by_cause'])}"
+    if witnessed:
+        value += f"; clear of machine stalls: {counts(c['clear_by_cause'])}"
+    return [(label, value, "", "")]
 
 
 def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
@@ -742,11 +839,15 @@ def _rows(figures: dict[str, Any]) -> list[tuple[str, str, str, str]]:
          + ("" if st is None else f"; {st['spread']['n']} over 1 ms, "
             f"{st['spread']['in_stalls']} of them in machine stalls"), "within 1 ms",
          _verdict(s["max"] is not None and s["max"] <= t["spread_max_ms"])),
+        *_thread_rows(lp, "spread", "  where the loop's thread was in those ticks' writes",
+                      st is not None),
         (f"last command issued after the deadline p50 / p99 / max ({hz}, {ia['n']} ticks)",
          f"{_f(ia['p50'])} / {_f(ia['p99'])} / {_f(ia['max'])} ms", "", ""),
         (f"planner step p50 / p99 / max ({hz}, {pj['n']} steps)",
          f"{_f(pj['p50'])} / {_f(pj['p99'])} / {_f(pj['max'])} ms",
          f"budget {lp['budget_ms']:g} ms", ""),
+        *_thread_rows(lp, "slow_step", f"  planner steps past their budget ({hz}), where "
+                      "the planner's thread was", st is not None),
         (f"tick work p50 / p99 / max ({hz}, the planner's wait included)",
          f"{_f(lp['work_ms']['p50'])} / {_f(lp['work_ms']['p99'])} / "
          f"{_f(lp['work_ms']['max'])} ms", "", ""),
