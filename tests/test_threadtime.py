@@ -125,6 +125,9 @@ async def test_the_bench_notes_a_planner_step_past_its_budget_and_where_its_thre
     finally:
         assert runner.close(5.0)
     await asyncio.sleep(0)
+    assert len(outliers.clocks) == 1  # the planner's thread read its counters
+    outliers.close()
+    assert outliers.clocks == []
     assert len(outliers.intervals["miss"]) == 1
     (t0, t1), = outliers.intervals["slow_step"]
     assert t1 - t0 >= 0.05

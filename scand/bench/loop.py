@@ -427,6 +427,13 @@ class _Outliers:
 
     intervals: dict[str, list[tuple[float, float]]]
     stretches: dict[str, list[Any]]
+    clocks: list[Any]  # the threads' ThreadClocks, closed by close()
+
+    def close(self) -> None:
+        """Close the threads' counter files (once the daemon's threads are done)."""
+        for clock in self.clocks:
+            clock.close()
+        self.clocks.clear()
 
 
 def _hook_outliers(running: Any) -> _Outliers:
@@ -450,6 +457,7 @@ def _hook_outliers(running: Any) -> _Outliers:
     ask, step = runner.ask, runner.planner.step
     counters = threadtime.available()
     clocks = threading.local()  # one ThreadClock per thread: its files are its own
+    opened: list[Any] = []
 
     def read() -> Any:
         if not counters:
@@ -457,6 +465,7 @@ def _hook_outliers(running: Any) -> _Outliers:
         clock = getattr(clocks, "clock", None)
         if clock is None:
             clock = clocks.clock = threadtime.ThreadClock()
+            opened.append(clock)
         return clock.read()
 
     def noted_lateness(start: float, due: float) -> float:
@@ -507,7 +516,7 @@ def _hook_outliers(running: Any) -> _Outliers:
     runner._missed = noted_miss
     runner.ask = noted_ask
     runner.planner.step = noted_step
-    return _Outliers(out, stretches)
+    return _Outliers(out, stretches, opened)
 
 
 def _causes(intervals: Sequence[tuple[float, float]], stretches: Sequence[Any],
@@ -664,6 +673,8 @@ async def measure_run(config: Any, *, ticks: int, pattern: str = DEFAULT_PATTERN
                    on_publish=on_publish, on_ready=on_ready),
         generator, ready, stop, timeout_s, name="scand-bench")
     box["timed_out"] = timed_out
+    if box["outliers"] is not None:
+        box["outliers"].close()
     start, end = window.start, window.end
     if start is None or end is None:
         raise RuntimeError(f"the scan never ran a whole window (timed out: {box['timed_out']}; "
