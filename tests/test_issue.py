@@ -163,3 +163,24 @@ async def test_a_busy_link_is_skipped_and_the_others_go(cell: Cell) -> None:
     assert robot.issued_s is not None  # the robot's lane was free
     await asyncio.gather(*first.tasks)
     assert cell.probe_sim.fired == [(5, 5)]
+
+
+async def test_a_command_that_finds_its_link_taken_goes_when_the_link_is_free(cell: Cell) -> None:
+    """A request outside the lanes (a reopen's first request) holds the table's turn: this
+    tick's setpoint is not written in the issue (no spread counts it) but when the turn
+    comes, and it is answered."""
+    reading = asyncio.ensure_future(cell.table.encoder())
+    await asyncio.sleep(0)  # its request is written: the turn is taken
+    frames = cell.table.stats.frames_out
+    _pend(cell.loop, 7)
+    issue = cell.loop._issue(due=0.0)
+    assert issue is not None
+    table = issue.sent["table"]
+    assert table is not None
+    assert table.issued_s is None
+    assert cell.table.stats.frames_out == frames  # not yet
+    assert issue.sent["probe"].issued_s is not None  # type: ignore[union-attr]
+    await reading
+    await asyncio.gather(*issue.tasks)
+    assert table.ok
+    assert cell.table.stats.frames_out == frames + 2  # the setpoint, then the encoder read
