@@ -234,7 +234,7 @@ def test_describe_says_what_each_thread_got() -> None:
     assert realtime.describe(loop, planner) == ("loop SCHED_FIFO 30 on CPU 1, planner "
                                                 "SCHED_FIFO 29 on CPU 1")
     assert realtime.describe(realtime.Promotion(), None) == "loop normal scheduling"
-    kept = realtime.KeptOff(cpu=1, moved=12)
+    kept = realtime.KeptOff(cpu=1)  # describe reads the CPU they were moved off
     assert realtime.describe(loop, planner, None, kept) == (
         "loop SCHED_FIFO 30 on CPU 1, planner SCHED_FIFO 29 on CPU 1, other threads off CPU 1")
 

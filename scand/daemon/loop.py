@@ -703,12 +703,17 @@ class Loop:
         return self.links.table is not None
 
     def _prepare(self, name: str, c: Commands, table_lost: bool) -> Any:
-        """Link ``name``'s command of this tick (:meth:`_has_command`), checked and encoded
-        (ValueError if it cannot go)."""
-        probe, robot = self.links.probe, self.links.robot
-        if name == "probe" and probe is not None and c.pulse_seq is not None:
+        """Link ``name``'s command of this tick (one :meth:`_has_command` said it has),
+        checked and encoded (ValueError if it cannot go)."""
+        if name == "probe":
+            probe = self.links.probe
+            assert probe is not None
+            assert c.pulse_seq is not None
             return probe.prepare_pulse(c.pulse_seq, c.tick)
-        if name == "robot" and robot is not None and c.q is not None:
+        if name == "robot":
+            robot = self.links.robot
+            assert robot is not None
+            assert c.q is not None
             return robot.prepare_target(c.tick, c.q.tolist(), c.tick * self.dt)
         table = self.links.table
         assert table is not None

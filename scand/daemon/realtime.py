@@ -119,9 +119,13 @@ class KeptOff:
     """What :func:`keep_off` did to the process's other threads, and how to undo it."""
 
     cpu: int | None = None  # the CPU they were moved off (None: none was moved)
-    moved: int = 0  # threads moved
     refused: list[str] = field(default_factory=list)  # what could not be done, and why
     _before: dict[int, set[int]] = field(default_factory=dict)  # thread id: CPUs before
+
+    @property
+    def moved(self) -> int:
+        """Threads moved (and not yet given back)."""
+        return len(self._before)
 
 
 def keep_off(cpu: int, keep: set[int], tasks: str = "/proc/self/task") -> KeptOff:
@@ -153,7 +157,6 @@ def keep_off(cpu: int, keep: set[int], tasks: str = "/proc/self/task") -> KeptOf
             done.refused.append(f"thread {tid} off CPU {cpu}: {_why(exc)}")
             continue
         done._before[tid] = before
-    done.moved = len(done._before)
     if done.moved:
         done.cpu = cpu
     return done
@@ -166,7 +169,7 @@ def give_back(done: KeptOff) -> None:
         with contextlib.suppress(OSError):  # ended meanwhile
             os.sched_setaffinity(tid, before)
     done._before.clear()
-    done.moved, done.cpu = 0, None
+    done.cpu = None
 
 
 @dataclass
