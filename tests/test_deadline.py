@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from looputil import MemoryBus
 
 from scand.cell import Cell, default_cell
 from scand.daemon.bus import Received
@@ -345,25 +346,6 @@ async def test_a_slow_planner_is_not_helped_by_the_freeze_grace(runners: Any) ->
 
 
 # ------------------------------------------------------------------ the loop, virtual time
-
-
-class MemoryBus:
-    """The loop's bus side without Zenoh: samples in, records and events collected."""
-
-    def __init__(self) -> None:
-        self.inbox: list[Received] = []
-        self.states: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
-
-    def drain(self) -> list[Received]:
-        out, self.inbox = self.inbox, []
-        return out
-
-    def publish_state(self, record: Any) -> None:
-        self.states.append(record)
-
-    def publish_event(self, event: Any) -> None:
-        self.events.append(event)
 
 
 class SteppedClock(VirtualClock):

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from linkutil import wait_until
+from looputil import Fallback, MemoryBus
 
 from scand.cell import default_cell
 from scand.config import ProbeLinkConfig, RobotLinkConfig, TableLinkConfig
@@ -29,32 +30,11 @@ from scand.links.sim.probe import ProbeSimulator
 from scand.links.sim.robot import RobotSimulator
 from scand.links.sim.table import TableSimulator
 from scand.links.table import SerialTableLink, open_table_link
-from scand.planning.fallback import rotate_out_of_range
-from scand.planning.interface import StepContext, StepResult, TableState
 
 pytestmark = pytest.mark.usefixtures("no_leaks")  # conftest.py
 
 CELL = default_cell()
 Q_HOME = np.zeros(6)  # rad, inside every joint's limits
-
-
-class _Bus:
-    def drain(self) -> list[Any]:
-        return []
-
-    def publish_state(self, record: Any) -> None:
-        pass
-
-    def publish_event(self, event: Any) -> None:
-        pass
-
-
-class _Fallback:
-    def reset(self, state: TableState) -> None:
-        pass
-
-    def step(self, ctx: StepContext) -> StepResult:
-        return rotate_out_of_range(ctx)
 
 
 @dataclass
@@ -76,8 +56,8 @@ async def cell() -> AsyncIterator[Cell]:
     assert table_sim is not None
     assert probe_sim is not None
     assert robot_sim is not None
-    runner = PlannerRunner(_Fallback(), None)
-    loop = Loop(Cycle(CELL, "fallback"), runner, _Bus(), Links(table, robot, probe),
+    runner = PlannerRunner(Fallback(), None)
+    loop = Loop(Cycle(CELL, "fallback"), runner, MemoryBus(), Links(table, robot, probe),
                 clock=RealClock())
     try:
         await probe.arm("p1", 10)

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any, ClassVar
 
+from looputil import MemoryBus
 from test_bus import WAIT_S, bus_pair, loc, toolpath_publisher
 
 from scand.cell import Cell
@@ -37,15 +38,13 @@ def _cell(dt: float = 0.05) -> Cell:
     return Cell.from_config(msgspec.structs.replace(default_config().cell, dt=dt))
 
 
-class ListeningBus:
+class ListeningBus(MemoryBus):
     """The loop's side of the bus in memory, with the real bus's listener: ``arrive`` puts
     samples in the inbox and calls the listener on the next turn of the event loop (as the
     real bus's ``call_soon_threadsafe`` wake-up does)."""
 
     def __init__(self) -> None:
-        self.inbox: list[Received] = []
-        self.states: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
+        super().__init__()
         self.listener: Callable[[], None] | None = None
 
     def set_listener(self, listener: Callable[[], None] | None) -> None:
@@ -55,16 +54,6 @@ class ListeningBus:
         self.inbox.append(received)
         if self.listener is not None:
             asyncio.get_running_loop().call_soon(self.listener)
-
-    def drain(self) -> list[Received]:
-        out, self.inbox = self.inbox, []
-        return out
-
-    def publish_state(self, record: Any) -> None:
-        self.states.append(record)
-
-    def publish_event(self, event: Any) -> None:
-        self.events.append(event)
 
 
 class ColumnReader:

@@ -10,6 +10,7 @@ import time
 from types import SimpleNamespace
 
 import pytest
+from looputil import MemoryBus
 
 from scand.bench import loop as bench_loop
 from scand.bench import threadtime
@@ -98,23 +99,12 @@ class _Sleeper:
         return StepResult(0.0)
 
 
-class _Bus:
-    def drain(self) -> list[object]:
-        return []
-
-    def publish_state(self, record: object) -> None:
-        pass
-
-    def publish_event(self, event: object) -> None:
-        pass
-
-
 async def test_the_bench_notes_a_planner_step_past_its_budget_and_where_its_thread_was(
 ) -> None:
     cell = default_cell()
     planner = _Sleeper()
     runner = PlannerRunner(planner, 0.01, isolate_maps=False)
-    loop = Loop(Cycle(cell, "sleeper"), runner, _Bus(), Links(), clock=RealClock())
+    loop = Loop(Cycle(cell, "sleeper"), runner, MemoryBus(), Links(), clock=RealClock())
     try:
         outliers = bench_loop._hook_outliers(SimpleNamespace(loop=loop, runner=runner))
         ctx = StepContext(cell=cell, maps=None, k=0,  # type: ignore[arg-type]

@@ -5,7 +5,8 @@ cycle, planner or bus."""
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+
+from looputil import Fallback, MemoryBus
 
 from scand.cell import default_cell
 from scand.daemon.bus import Received
@@ -14,8 +15,6 @@ from scand.daemon.deadline import PlannerRunner
 from scand.daemon.loop import Links, Loop, LoopOptions, RealClock, VirtualClock
 from scand.daemon.warm import RENEW_AFTER, ArrivalWarmer
 from scand.patterns import generate, to_locations
-from scand.planning.fallback import rotate_out_of_range
-from scand.planning.interface import StepContext, StepResult, TableState
 
 CELL = default_cell()
 
@@ -43,34 +42,6 @@ def test_the_scratch_cycle_is_renewed_so_it_stays_small() -> None:
     assert len(first.assembler) == RENEW_AFTER
 
 
-class _Bus:
-    """The loop's bus side without Zenoh."""
-
-    def __init__(self) -> None:
-        self.inbox: list[Received] = []
-        self.events: list[dict[str, Any]] = []
-
-    def drain(self) -> list[Received]:
-        out, self.inbox = self.inbox, []
-        return out
-
-    def publish_state(self, record: Any) -> None:
-        pass
-
-    def publish_event(self, event: Any) -> None:
-        self.events.append(event)
-
-
-class _Fallback:
-    name = "fallback"
-
-    def reset(self, state: TableState) -> None:
-        pass
-
-    def step(self, ctx: StepContext) -> StepResult:
-        return rotate_out_of_range(ctx)
-
-
 async def _run(loop: Loop, seconds: float) -> None:
     stop = asyncio.Event()
     asyncio.get_running_loop().call_later(seconds, stop.set)
@@ -80,9 +51,9 @@ async def _run(loop: Loop, seconds: float) -> None:
 async def test_the_loop_warms_up_while_it_waits_and_its_own_cycle_sees_nothing_of_it(
 ) -> None:
     cell = default_cell()  # Δt 0.1 s: ~0.1 s of waiting per tick
-    runner = PlannerRunner(_Fallback(), 0.05)
+    runner = PlannerRunner(Fallback(), 0.05)
     cycle = Cycle(cell, "fallback")
-    bus = _Bus()
+    bus = MemoryBus()
     loop = Loop(cycle, runner, bus, Links(), clock=RealClock(),
                 options=LoopOptions(warm_every_s=0.01))
     warmer = loop._warmer
@@ -98,14 +69,14 @@ async def test_the_loop_warms_up_while_it_waits_and_its_own_cycle_sees_nothing_o
     assert runner.asked == 0  # nor its planner
 
 
-def _loop_with_a_path() -> tuple[Loop, PlannerRunner, Cycle, _Bus, int]:
+def _loop_with_a_path() -> tuple[Loop, PlannerRunner, Cycle, MemoryBus, int]:
     """A loop on a real clock, warming up every 10 ms, with a 4-location path in its bus;
     and how many locations that path has."""
     cell = default_cell()
-    runner = PlannerRunner(_Fallback(), 0.05)
+    runner = PlannerRunner(Fallback(), 0.05)
     cycle = Cycle(cell, "fallback")
     cycle.bind_planner(runner)  # type: ignore[arg-type]
-    bus = _Bus()
+    bus = MemoryBus()
     locations = to_locations(generate("hold", steps=4, yaw=40.0), path_id="p1", dt=cell.dt)
     bus.inbox.append(Received(list(locations), 0.0, "test/toolpath", "json"))
     loop = Loop(cycle, runner, bus, Links(), clock=RealClock(),
@@ -127,10 +98,11 @@ async def test_a_path_runs_as_before_with_warm_ups_between_its_ticks() -> None:
 
 
 def test_no_warm_ups_on_a_virtual_clock_or_when_switched_off() -> None:
-    runner = PlannerRunner(_Fallback(), None)
+    runner = PlannerRunner(Fallback(), None)
     try:
-        virtual = Loop(Cycle(CELL, "fallback"), runner, _Bus(), Links(), clock=VirtualClock())
-        off = Loop(Cycle(CELL, "fallback"), runner, _Bus(), Links(), clock=RealClock(),
+        virtual = Loop(Cycle(CELL, "fallback"), runner, MemoryBus(), Links(),
+                       clock=VirtualClock())
+        off = Loop(Cycle(CELL, "fallback"), runner, MemoryBus(), Links(), clock=RealClock(),
                    options=LoopOptions(warm_every_s=0.0))
         assert virtual._warmer is None  # a replay's ticks do the same on every run
         assert off._warmer is None
