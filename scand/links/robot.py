@@ -35,6 +35,7 @@ import structlog
 
 from scand.config import RobotLinkConfig
 from scand.kinematics import LIMIT_EPS, Arm
+from scand.links import heldwrite
 from scand.links import robot_wire as wire
 from scand.links.errors import LinkDown, LinkError, LinkTimeout, ProtocolError
 from scand.links.recorder import FlightRecorder
@@ -200,6 +201,28 @@ class _Session:
         self.framer = framer
         self.hello = hello
         self.started_loop_s = 0.0  # s, event-loop clock when the session came up
+        sock = writer.get_extra_info("socket")
+        fd = -1 if sock is None else sock.fileno()
+        # the socket's descriptor for heldwrite.send, where that may be used; else None
+        self._fd: int | None = (fd if heldwrite.AVAILABLE and fd >= 0
+                                and heldwrite.non_blocking(fd) else None)
+
+    def write(self, data: bytes) -> None:
+        """Hand ``data`` to the connection. With nothing queued before it, it is sent at
+        once holding the interpreter lock (:mod:`scand.links.heldwrite`: no other thread
+        slips in between a tick's writes); what the kernel did not take, or everything
+        where that cannot be used or the send failed, goes through the transport, which
+        queues it, or reports the failure as the connection's loss."""
+        transport = self.writer.transport
+        if self._fd is not None and transport.get_write_buffer_size() == 0:
+            try:
+                n = heldwrite.send(self._fd, data)
+            except OSError:
+                n = 0
+            if n == len(data):
+                return
+            data = data[n:]
+        self.writer.write(data)
 
     def abort(self) -> None:
         """Drop the connection now, without waiting for unsent bytes."""
@@ -571,7 +594,7 @@ class TcpRobotLink:
         session = session or self._session
         if session is None or session.writer.is_closing():
             raise LinkDown(f"robot link to {self.host}:{self.port} is down")
-        session.writer.write(line)
+        session.write(line)
         self.recorder.record_out(line[:-1])  # frames are recorded without their "\n"
         if session.writer.transport.get_write_buffer_size() > _MAX_WRITE_BUFFER:
             session.abort()  # the reader sees the reset and reports link_down

@@ -7,8 +7,10 @@ read goes through the link's *framer* (:class:`Framer`: ``feed(bytes) -> frames`
 at once, so framing errors are counted the moment the bytes arrive; the complete
 frames wait in a bounded queue for :meth:`SerialStream.read_frame`.
 
-Writes go straight to the descriptor; what the kernel does not take at once is kept
-(at most :data:`MAX_WRITE_BUFFER` bytes) and flushed with ``loop.add_writer``.
+Writes go straight to the descriptor, holding the interpreter lock where the descriptor is
+non-blocking (:mod:`scand.links.heldwrite`: no other thread slips in between a tick's
+writes); what the kernel does not take at once is kept (at most :data:`MAX_WRITE_BUFFER`
+bytes) and flushed with ``loop.add_writer``.
 pyserial's own ``write`` is not used: with ``write_timeout=0`` it spins on
 ``EAGAIN``, with any other timeout it blocks the loop.
 
@@ -47,6 +49,7 @@ import serial
 import serial.rs485
 import structlog
 
+from scand.links import heldwrite
 from scand.links.errors import LinkDown, LinkError, LinkTimeout
 from scand.links.recorder import FlightRecorder
 
@@ -108,6 +111,8 @@ class SerialStream(Generic[F]):
         self._port = port
         self._on_down = on_down  # called once with the reason when the port fails
         self._fd: int = port.fileno()
+        self._write_fd = (heldwrite.write if heldwrite.AVAILABLE
+                          and heldwrite.non_blocking(self._fd) else os.write)
         self._framer = framer
         self._loop = asyncio.get_running_loop()
         self._frames: deque[F] = deque()
@@ -201,7 +206,7 @@ class SerialStream(Generic[F]):
     def _os_write(self, data: bytes) -> int | None:
         """Bytes the kernel took (0 when it would block); None after a failure."""
         try:
-            return os.write(self._fd, data)
+            return self._write_fd(self._fd, data)
         except BlockingIOError:
             return 0
         except OSError as exc:
