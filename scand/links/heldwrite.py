@@ -5,12 +5,12 @@ the GIL for the call.
 Why: the loop writes a tick's three commands back to back (docs/daemon.md, "The three
 links in step"). ``os.write`` and ``socket.send`` release the interpreter lock around the
 system call, and a thread that was waiting for it takes it there: Zenoh's thread with a
-sample for the bus, whose callback holds the lock ~0.13 ms (longer when its CPU is taken
-from it). The loop's thread then waits for the lock between two writes. Measured on the
-benchmark (docs/benchmarks.md, "Writes that keep the interpreter lock"), the writes'
-window was 0.23 ms at the median in the ticks a callback overlapped, against 0.10 ms in
-the others, and nine of the ten widest windows were such ticks. Holding the lock for the
-call closes that door: the callback runs once the loop lets go after the writes.
+sample for the bus, whose callback runs 0.05 ms at the median, 0.12 ms at p99 (longer
+when its CPU is taken from it). The loop's thread then waits for it between two writes.
+Measured on the benchmark (docs/benchmarks.md, "Writes that keep the interpreter lock"),
+the writes' window was 0.23 ms at the median in the ticks a callback overlapped, against
+0.10 ms in the others, and nine of the ten widest windows were such ticks. Holding the lock
+for the call closes that door: the callback runs once the loop lets go after the writes.
 
 Only for descriptors in non-blocking mode (:func:`non_blocking`): a call that holds the
 lock must never wait. Both functions behave as their ``os`` and ``socket`` counterparts do
