@@ -27,13 +27,14 @@ import ctypes
 import fcntl
 import os
 import socket
+from collections.abc import Callable
 
 __all__ = ["AVAILABLE", "non_blocking", "send", "write"]
 
 _MSG_FLAGS = getattr(socket, "MSG_NOSIGNAL", 0) | getattr(socket, "MSG_DONTWAIT", 0)
 
 
-def _load() -> tuple[object | None, object | None]:
+def _load() -> tuple[Callable[..., int] | None, Callable[..., int] | None]:
     try:
         libc = ctypes.PyDLL(None, use_errno=True)  # the process's own symbols: libc's
         c_write, c_send = libc.write, libc.send
@@ -68,7 +69,7 @@ def write(fd: int, data: bytes) -> int:
     """``write(2)`` of ``data`` to the non-blocking descriptor ``fd``, holding the GIL;
     the bytes taken (see the module docstring for the errors)."""
     assert _C_WRITE is not None, "heldwrite.write is not available here (AVAILABLE)"
-    return _result(_C_WRITE(fd, bytes(data), len(data)))  # type: ignore[operator]
+    return _result(_C_WRITE(fd, bytes(data), len(data)))
 
 
 def send(fd: int, data: bytes) -> int:
@@ -76,4 +77,4 @@ def send(fd: int, data: bytes) -> int:
     ``SIGPIPE``), holding the GIL; the bytes taken (see the module docstring for the
     errors)."""
     assert _C_SEND is not None, "heldwrite.send is not available here (AVAILABLE)"
-    return _result(_C_SEND(fd, bytes(data), len(data), _MSG_FLAGS))  # type: ignore[operator]
+    return _result(_C_SEND(fd, bytes(data), len(data), _MSG_FLAGS))

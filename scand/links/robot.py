@@ -214,7 +214,8 @@ class _Session:
         where that cannot be used or the send failed, goes through the transport, which
         queues it, or reports the failure as the connection's loss."""
         transport = self.writer.transport
-        if self._fd is not None and transport.get_write_buffer_size() == 0:
+        if (self._fd is not None and not transport.is_closing()  # the descriptor still ours
+                and transport.get_write_buffer_size() == 0):
             try:
                 n = heldwrite.send(self._fd, data)
             except OSError:
