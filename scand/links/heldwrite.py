@@ -24,10 +24,14 @@ use ``os.write`` and ``socket.send``.
 from __future__ import annotations
 
 import ctypes
-import fcntl
 import os
 import socket
 from collections.abc import Callable
+
+try:
+    import fcntl
+except ImportError:  # not a POSIX system: nothing here is used (AVAILABLE is False)
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = ["AVAILABLE", "non_blocking", "send", "write"]
 
@@ -35,6 +39,8 @@ _MSG_FLAGS = getattr(socket, "MSG_NOSIGNAL", 0) | getattr(socket, "MSG_DONTWAIT"
 
 
 def _load() -> tuple[Callable[..., int] | None, Callable[..., int] | None]:
+    if fcntl is None:
+        return None, None
     try:
         libc = ctypes.PyDLL(None, use_errno=True)  # the process's own symbols: libc's
         c_write, c_send = libc.write, libc.send
@@ -54,7 +60,10 @@ AVAILABLE: bool = _C_WRITE is not None and _C_SEND is not None
 
 
 def non_blocking(fd: int) -> bool:
-    """Whether descriptor ``fd`` is in non-blocking mode (``O_NONBLOCK``)."""
+    """Whether descriptor ``fd`` is in non-blocking mode (``O_NONBLOCK``); False where
+    that cannot be told (not a POSIX system)."""
+    if fcntl is None:
+        return False
     return bool(fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_NONBLOCK)
 
 
