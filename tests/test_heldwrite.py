@@ -16,7 +16,7 @@ import serial
 from scand.links import heldwrite, table_wire
 from scand.links import robot_wire as wire
 from scand.links.robot import _Session
-from scand.links.serialio import SerialStream, open_serial
+from scand.links.serialio import SerialStream
 
 pytestmark = pytest.mark.skipif(not heldwrite.AVAILABLE, reason="no C library here")
 
@@ -90,31 +90,22 @@ def test_non_blocking_reads_the_descriptor_mode() -> None:
         os.close(w)
 
 
-async def test_a_serial_stream_on_a_pty_writes_holding_the_lock_and_the_bytes_arrive() -> None:
-    master, slave = os.openpty()
-    try:
-        stream = open_serial(os.ttyname(slave), 115200, framer=table_wire.FrameParser())
-        try:
-            assert stream._write_fd is heldwrite.write
-            stream.write(b"\x7eabc\x7e")
-            assert os.read(master, 100) == b"\x7eabc\x7e"
-        finally:
-            stream.close()
-    finally:
-        os.close(master)
-        os.close(slave)
-
-
-async def test_a_serial_stream_on_a_blocking_descriptor_uses_os_write() -> None:
+@pytest.mark.parametrize("blocking", [False, True], ids=["non-blocking", "blocking"])
+async def test_a_serial_stream_holds_the_lock_only_on_a_non_blocking_descriptor(
+        blocking: bool) -> None:
+    """pyserial opens ports non-blocking: the stream then writes holding the lock; on a
+    descriptor made blocking it uses ``os.write`` (a call holding the lock must never
+    wait). The bytes arrive either way."""
     master, slave = os.openpty()
     port = serial.serial_for_url(os.ttyname(slave), baudrate=115200, timeout=0)
     try:
-        os.set_blocking(port.fileno(), True)  # a call that holds the lock must never wait
+        if blocking:
+            os.set_blocking(port.fileno(), True)
         stream = SerialStream(port, "pty", table_wire.FrameParser())
         try:
-            assert stream._write_fd is os.write
-            stream.write(b"xyz")
-            assert os.read(master, 100) == b"xyz"
+            assert stream._write_fd is (os.write if blocking else heldwrite.write)
+            stream.write(b"\x7eabc\x7e")
+            assert os.read(master, 100) == b"\x7eabc\x7e"
         finally:
             stream.close()
     finally:
