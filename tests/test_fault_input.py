@@ -781,7 +781,8 @@ def test_a_sample_of_100000_locations_does_not_stall_the_loop(huge_samples: Outc
     assert all("link down" not in e["reason"] for e in cuts), cuts
     # a loop stalled by the sample skipped seconds of deadlines; a machine busy elsewhere may
     # hold it past one 0.1 s deadline, never two
-    assert all(e["skipped"] <= 1 for e in out.of_kind("late")), out.of_kind("late")
+    skipping = [e["reason"] for e in out.of_kind("late") if e["skipped"] > 1]
+    assert skipping == [], took
 
 
 def test_the_huge_samples_run_leaves_nothing_behind(huge_samples: Outcome) -> None:
