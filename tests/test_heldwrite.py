@@ -40,7 +40,7 @@ def test_write_puts_the_bytes_on_the_descriptor() -> None:
 def test_write_to_a_full_pipe_takes_what_fits_then_says_it_would_block() -> None:
     r, w = _non_blocking_pipe()
     try:
-        size = fcntl.fcntl(w, 1032)  # F_GETPIPE_SZ
+        size = fcntl.fcntl(w, fcntl.F_GETPIPE_SZ)
         data = bytes(range(256)) * (2 * size // 256)
         n = heldwrite.write(w, data)
         assert 0 < n < len(data)
@@ -79,12 +79,15 @@ def test_send_delivers_and_a_closed_peer_is_an_error_not_a_signal() -> None:
         b.close()
 
 
-def test_non_blocking_reads_the_descriptor_mode() -> None:
+def test_non_blocking_reads_the_descriptor_mode_and_usable_needs_it() -> None:
     r, w = os.pipe()
     try:
         assert not heldwrite.non_blocking(w)
+        assert not heldwrite.usable(w)
         os.set_blocking(w, False)
         assert heldwrite.non_blocking(w)
+        assert heldwrite.usable(w)
+        assert not heldwrite.usable(-1)  # a closed socket's fileno()
     finally:
         os.close(r)
         os.close(w)

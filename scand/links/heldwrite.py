@@ -12,13 +12,13 @@ the writes' window was 0.23 ms at the median in the ticks a callback overlapped,
 0.10 ms in the others, and nine of the ten widest windows were such ticks. Holding the lock
 for the call closes that door: the callback runs once the loop lets go after the writes.
 
-Only for descriptors in non-blocking mode (:func:`non_blocking`): a call that holds the
-lock must never wait. Both functions behave as their ``os`` and ``socket`` counterparts do
-on such a descriptor: they return the bytes the kernel took, raise ``BlockingIOError`` when
-it took none, and ``OSError`` (with its errno) on any other failure; ``EINTR`` is raised
-too (the caller retries later, as for ``EAGAIN``), not retried here. Where the C library's
-functions cannot be found (not a POSIX system), :data:`AVAILABLE` is False and the callers
-use ``os.write`` and ``socket.send``.
+Only for descriptors in non-blocking mode (:func:`usable` says whether one is): a call
+that holds the lock must never wait. Both functions behave as their ``os`` and ``socket``
+counterparts do on such a descriptor: they return the bytes the kernel took, raise
+``BlockingIOError`` when it took none, and ``OSError`` (with its errno) on any other
+failure; ``EINTR`` is raised too (the caller retries later, as for ``EAGAIN``), not
+retried here. Where the C library's functions cannot be found (not a POSIX system),
+:data:`AVAILABLE` is False and the callers use ``os.write`` and ``socket.send``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ try:
 except ImportError:  # not a POSIX system: nothing here is used (AVAILABLE is False)
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["AVAILABLE", "non_blocking", "send", "write"]
+__all__ = ["AVAILABLE", "non_blocking", "send", "usable", "write"]
 
 _MSG_FLAGS = getattr(socket, "MSG_NOSIGNAL", 0) | getattr(socket, "MSG_DONTWAIT", 0)
 
@@ -65,6 +65,12 @@ def non_blocking(fd: int) -> bool:
     if fcntl is None:
         return False
     return bool(fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_NONBLOCK)
+
+
+def usable(fd: int) -> bool:
+    """Whether :func:`write` and :func:`send` may be used on descriptor ``fd``: they are
+    available here, and ``fd`` is open (≥ 0) and non-blocking."""
+    return AVAILABLE and fd >= 0 and non_blocking(fd)
 
 
 def _result(n: int) -> int:

@@ -204,8 +204,7 @@ class _Session:
         sock = writer.get_extra_info("socket")
         fd = -1 if sock is None else sock.fileno()
         # the socket's descriptor for heldwrite.send, where that may be used; else None
-        self._fd: int | None = (fd if heldwrite.AVAILABLE and fd >= 0
-                                and heldwrite.non_blocking(fd) else None)
+        self._fd: int | None = fd if heldwrite.usable(fd) else None
 
     def write(self, data: bytes) -> None:
         """Hand ``data`` to the connection. With nothing queued before it, it is sent at

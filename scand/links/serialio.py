@@ -111,8 +111,7 @@ class SerialStream(Generic[F]):
         self._port = port
         self._on_down = on_down  # called once with the reason when the port fails
         self._fd: int = port.fileno()
-        self._write_fd = (heldwrite.write if heldwrite.AVAILABLE
-                          and heldwrite.non_blocking(self._fd) else os.write)
+        self._write_fd = heldwrite.write if heldwrite.usable(self._fd) else os.write
         self._framer = framer
         self._loop = asyncio.get_running_loop()
         self._frames: deque[F] = deque()
