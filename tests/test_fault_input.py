@@ -17,13 +17,14 @@ results. docs/reliability.md ("Bad input") lists the cases and names the tests.
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import threading
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import pairwise
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import msgspec
 import numpy as np
@@ -332,6 +333,13 @@ class Source:
                     congestion_control=zenoh.CongestionControl.BLOCK, **kw)
         self.scenario.samples += 1
         return self.scenario.samples
+
+    async def put_off_loop(self, payload: Payload) -> int:
+        """:meth:`put` from a worker thread: for payloads of megabytes, whose put copies them
+        for tens of ms (longer while congestion control blocks on a busy receiver). The
+        daemon's loop runs on this test's event loop, where a generator, another program,
+        never runs: a put made on it would stall the loop the test checks."""
+        return await asyncio.to_thread(self.put, payload)
 
     async def schedule(self, steps: Sequence[Sequence[Payload]]) -> list[list[int]]:
         """Put ``steps[i]`` at ``t0 + (i − LEAD)·Δt``, as a generator keeping ``LEAD``
@@ -692,12 +700,26 @@ def _garbage_10mb() -> bytes:
     return b"[" + b",".join([item] * n) + b",}"
 
 
-async def _huge_samples(sc: Scenario, src: Source) -> None:
-    """Scenario 2: 100 000 locations in one sample, 17 MB, 10 MB of bad JSON, a good path."""
-    data = _big_batch()
+class _HugePayloads(NamedTuple):
+    """Scenario 2's three payloads, made before the daemon starts (encoding 100 000
+    locations holds the interpreter for ~0.1 s: a generator does that in its own process)."""
+
+    big: bytes  # 100 000 locations, ~10 MB
+    oversized: bytes  # 17 MB
+    garbage: bytes  # 10 MB of malformed JSON
+
+    @classmethod
+    def make(cls) -> _HugePayloads:
+        return cls(_big_batch(), _oversized(), _garbage_10mb())
+
+
+async def _huge_samples(sc: Scenario, src: Source, payloads: _HugePayloads) -> None:
+    """Scenario 2: 100 000 locations in one sample, 17 MB, 10 MB of bad JSON, a good path.
+    The three are put from a worker thread (:meth:`Source.put_off_loop`)."""
+    data = payloads.big
     sc.notes["big_bytes"] = len(data)
     t_put = time.perf_counter()
-    sc.notes["big_number"] = src.put((data, JSON))
+    sc.notes["big_number"] = await src.put_off_loop((data, JSON))
     await sc.wait("path 'big' to start",
                   lambda: any(e.get("path") == "big" for e in sc.trace.events))
     sc.notes["big_admitted_s"] = time.perf_counter() - t_put
@@ -707,8 +729,8 @@ async def _huge_samples(sc: Scenario, src: Source) -> None:
 
     await sc.wait("path 'big' measured for 10 steps, or cut",
                   lambda: measured_big() >= 10 or "path_cut" in sc.kinds())
-    sc.notes["oversized_number"] = src.put((_oversized(), JSON))
-    sc.notes["garbage_number"] = src.put((_garbage_10mb(), JSON))
+    sc.notes["oversized_number"] = await src.put_off_loop((payloads.oversized, JSON))
+    sc.notes["garbage_number"] = await src.put_off_loop((payloads.garbage, JSON))
     await sc.wait("both huge samples rejected", lambda: sc.count("rejected") >= 2)
 
     def links_up() -> bool:
@@ -727,7 +749,7 @@ async def _huge_samples(sc: Scenario, src: Source) -> None:
 @pytest.fixture(scope="module")
 def huge_samples() -> Outcome:
     """Scenario 2, run once for the module."""
-    return run_scenario(_huge_samples)
+    return run_scenario(functools.partial(_huge_samples, payloads=_HugePayloads.make()))
 
 
 def _big_cuts(out: Outcome) -> list[dict[str, Any]]:
