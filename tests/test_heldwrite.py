@@ -79,13 +79,11 @@ def test_send_delivers_and_a_closed_peer_is_an_error_not_a_signal() -> None:
         b.close()
 
 
-def test_non_blocking_reads_the_descriptor_mode_and_usable_needs_it() -> None:
+def test_usable_needs_a_non_blocking_descriptor() -> None:
     r, w = os.pipe()
     try:
-        assert not heldwrite.non_blocking(w)
         assert not heldwrite.usable(w)
         os.set_blocking(w, False)
-        assert heldwrite.non_blocking(w)
         assert heldwrite.usable(w)
         assert not heldwrite.usable(-1)  # a closed socket's fileno()
     finally:

@@ -28,18 +28,13 @@ import os
 import socket
 from collections.abc import Callable
 
-try:
-    import fcntl
-except ImportError:  # not a POSIX system: nothing here is used (AVAILABLE is False)
-    fcntl = None  # type: ignore[assignment]
-
-__all__ = ["AVAILABLE", "non_blocking", "send", "usable", "write"]
+__all__ = ["AVAILABLE", "send", "usable", "write"]
 
 _MSG_FLAGS = getattr(socket, "MSG_NOSIGNAL", 0) | getattr(socket, "MSG_DONTWAIT", 0)
 
 
 def _load() -> tuple[Callable[..., int] | None, Callable[..., int] | None]:
-    if fcntl is None:
+    if not hasattr(os, "get_blocking"):  # what usable() reads a descriptor's mode with
         return None, None
     try:
         libc = ctypes.PyDLL(None, use_errno=True)  # the process's own symbols: libc's
@@ -59,18 +54,10 @@ AVAILABLE: bool = _C_WRITE is not None and _C_SEND is not None
 """Whether :func:`write` and :func:`send` can be used here."""
 
 
-def non_blocking(fd: int) -> bool:
-    """Whether descriptor ``fd`` is in non-blocking mode (``O_NONBLOCK``); False where
-    that cannot be told (not a POSIX system)."""
-    if fcntl is None:
-        return False
-    return bool(fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_NONBLOCK)
-
-
 def usable(fd: int) -> bool:
     """Whether :func:`write` and :func:`send` may be used on descriptor ``fd``: they are
-    available here, and ``fd`` is open (≥ 0) and non-blocking."""
-    return AVAILABLE and fd >= 0 and non_blocking(fd)
+    available here, and ``fd`` is open (≥ 0) and non-blocking (``O_NONBLOCK``)."""
+    return AVAILABLE and fd >= 0 and not os.get_blocking(fd)
 
 
 def _result(n: int) -> int:
